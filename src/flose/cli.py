@@ -10,6 +10,7 @@ import time
 from pathlib import Path
 from typing import Optional
 
+import numpy as np
 import typer
 
 from flose.errors import FloseInputError
@@ -185,6 +186,51 @@ def train(
             c.print(f"{ph}: {r['steps']}/{r['total_steps']} steps in {r['elapsed_s'] / 60:.1f} min{extra}"
                     + (" (stopped by the time budget)" if r["stopped_by_budget"] else ""))
     c.print(f"run directory: {out}")
+
+
+@app.command()
+def predict(
+    dataset: Optional[Path] = typer.Option(None, "--dataset", help="BOP dataset folder (with --out FILE.csv)"),
+    split: str = typer.Option("test", "--split"),
+    input_dir: Optional[Path] = typer.Option(None, "--input", help="example folder: rgb.png depth.png camera.json model.ply mask.png"),
+    out: Path = typer.Option(..., "--out", help="results CSV (with --dataset) or output folder (with --input)"),
+    checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="run directory of `flose train` (default: the packaged model)"),
+    masks: str = typer.Option("gt", "--masks", help="gt (mask_visib) | detections"),
+    detections: Optional[Path] = typer.Option(None, "--detections", help="BOP detections JSON (COCO RLE masks)"),
+    targets: str = typer.Option("test_targets_bop19.json", "--targets"),
+    steps: int = typer.Option(10, "--steps", help="Euler steps K"),
+    solver: str = typer.Option("ransac+icp", "--solver", help="svd | svd+icp | ransac | ransac+icp | fpfh+icp | ..."),
+    hypotheses: int = typer.Option(1, "--hypotheses", help="flow samples per object; the best ICP fitness wins"),
+    resume: bool = typer.Option(True, "--resume/--no-resume", help="skip images already in FILE.csv.partial.jsonl"),
+    max_images: Optional[int] = typer.Option(None, "--max-images"),
+    overlays: Optional[Path] = typer.Option(None, "--overlays", help="folder for one overlay PNG per image"),
+    allow_unseen: bool = typer.Option(False, "--allow-unseen", help="run on meshes the checkpoint was not trained on"),
+    threads: Optional[int] = typer.Option(None, "--threads"),
+    device: str = typer.Option("cpu", "--device"),
+):
+    """Estimate poses: a BOP split -> results CSV (`flose evaluate` scores it), or one example folder -> pose JSON."""
+    from flose.data.io import write_json
+    from flose.pipeline import PoseEstimator
+    from flose.predict import predict_dataset, predict_example
+
+    if (dataset is None) == (input_dir is None):
+        raise FloseInputError(None, "pass exactly one of --dataset and --input", "--dataset DIR --out FILE.csv, or --input DIR --out OUT_DIR")
+    est = PoseEstimator(checkpoint, steps=steps, solver=solver, hypotheses=hypotheses, device=device, threads=threads,
+                        allow_unseen=allow_unseen)
+    c = _console()
+    if input_dir is not None:
+        e = predict_example(est, input_dir, out)
+        c.print(f"pose ({'ok' if e.ok else 'FAILED: ' + e.message}): score {e.score:.3f}, t = {np.round(e.t, 1).tolist()} mm")
+        c.print("seconds: " + ", ".join(f"{k} {v:.3f}" for k, v in e.times.items()))
+        c.print(f"wrote {out}/pose.json, overlay.png, scene.ply")
+        return
+    summary = predict_dataset(est, dataset, split, out, masks=masks, detections=detections, targets_filename=targets,
+                              resume=resume, max_images=max_images, overlays_dir=overlays)
+    write_json(Path(str(out) + ".summary.json"), summary)
+    m = summary["mean_seconds_per_object"]
+    c.print(f"{summary['estimates']} estimates on {summary['images']} images ({summary['resumed_images']} resumed, "
+            f"{summary['failed']} failed) -> {out}")
+    c.print("mean seconds per object: " + ", ".join(f"{k} {v:.3f}" for k, v in m.items()))
 
 
 @app.command()

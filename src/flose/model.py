@@ -14,7 +14,7 @@ from torch import nn
 from flose.config import FloseConfig
 from flose.data.samples import PointSample
 from flose.features.overlap import OverlapEncoder, overlap_loss
-from flose.flow.cfm import cfm_loss, euler_sample, noise_like, sample_time
+from flose.flow.cfm import cfm_loss, euler_sample, loss_weight, noise_like, sample_time
 from flose.flow.dit import FlowCondition, FlowDiT
 from flose.flow.encoding import fuse_features
 
@@ -85,7 +85,12 @@ class FloseModel(nn.Module):
         # batch is split over devices (DDP) and micro-batches
         t = batch["flow_t"] if "flow_t" in batch else sample_time(B, generator, device=x0.device)
         noise = batch["noise"] if "noise" in batch else noise_like(x0, generator)
-        loss, parts = cfm_loss(self.flow.velocity_fn(cond), x0, batch["q"].shape[1], t, noise)
+        fc = self.cfg.flow
+        # velocity (the paper): the anchor's null field is part of the loss (RPF); edm: only the T rows
+        # are supervised (the sampler resets Q anyway) and each sample is weighted to unit difficulty
+        loss, parts = cfm_loss(self.flow.velocity_fn(cond), x0, batch["q"].shape[1], t, noise,
+                               anchor_in_loss=fc.param == "velocity",
+                               weight=None if fc.param == "velocity" else loss_weight(t, fc.param, fc.sigma_data))
         return loss, {k: float(v) for k, v in parts.items()}
 
     @torch.no_grad()

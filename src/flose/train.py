@@ -403,7 +403,8 @@ class Trainer:
         self.opt.step()
         self.step += 1
         with torch.no_grad():
-            d = tc.ema_decay if self.step > tc.warmup_steps else 0.0
+            # warm-up of the average (as timm's ModelEmaV3): early steps do not dominate a short run
+            d = min(tc.ema_decay, (1.0 + self.step) / (10.0 + self.step))
             for k, v in self.trainable.state_dict().items():
                 if v.dtype.is_floating_point:
                     self.ema[k].mul_(d).add_(v.detach().float(), alpha=1 - d)
@@ -554,7 +555,10 @@ def train(cfg: FloseConfig, dataset: str | Path, split: str, run_dir: str | Path
             load_weights(model.encoder, load_safetensors(w), where=str(w))
     data = TrainData(cfg, dataset, split, run_dir, progress=progress and rank == 0, max_images=max_images)
     if rank == 0:
+        from flose.pipeline import mesh_fingerprint
+
         write_json(run_dir / "objects.json", {"obj_ids": data.obj_ids, "diameters": {str(k): v for k, v in data.diameters.items()},
+                                              "fingerprints": {str(k): mesh_fingerprint(q.model) for k, q in data.query.items()},
                                               "dataset": str(Path(dataset).resolve()), "split": split,
                                               "train_instances": len(data.train_idx), "val_instances": len(data.val_idx)})
     phases = [phase] if phase else list(PHASES)

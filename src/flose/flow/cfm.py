@@ -35,6 +35,9 @@ __all__ = [
     "anchored_path",
     "cfm_loss",
     "euler_sample",
+    "edm_coeffs",
+    "output_to_velocity",
+    "loss_weight",
     "ModelFn",
 ]
 
@@ -123,6 +126,55 @@ def anchored_path(x0: Tensor, x1: Tensor, t: Tensor | float, n_query: int) -> tu
 
 
 # --------------------------------------------------------------------------------------------------
+# output parametrisation
+# --------------------------------------------------------------------------------------------------
+
+
+def edm_coeffs(t: Tensor, sigma_data: float) -> tuple[Tensor, Tensor]:
+    """``(c_skip, c_out)`` of the ``"edm"`` parametrisation on our path ``X(t) = (1 - t) X(0) + t X(1)``.
+
+    With data of per-axis RMS ``sigma_data`` and unit noise, ``c_skip X(t)`` is the best *linear*
+    estimate of ``X(0)`` (``c_skip = (1 - t) s^2 / ((1 - t)^2 s^2 + t^2)``) and ``c_out`` the RMS of
+    what remains (``c_out = t s / sqrt((1 - t)^2 s^2 + t^2)``), so the network predicts a unit-variance
+    residual at every t: no identity map of the noisy input to learn at t ~ 1 (the velocity
+    parametrisation must reproduce the noise exactly there) and none to learn at t ~ 0 (c_skip -> 1).
+    ``t`` ``(B,)`` -> both ``(B, 1, 1)``.
+    """
+    t = t.float().reshape(-1, 1, 1)
+    s2 = sigma_data ** 2
+    den = (1 - t) ** 2 * s2 + t ** 2
+    return (1 - t) * s2 / den, t * sigma_data / den.sqrt()
+
+
+def output_to_velocity(out: Tensor, x_t: Tensor, t: Tensor, param: str = "velocity",
+                       sigma_data: float = 0.25) -> Tensor:
+    """The network output ``(B, M, 3)`` read as a velocity ``v_hat``.
+
+    ``"velocity"``: ``v_hat = out`` (RPF, the paper). ``"edm"``: ``X0_hat = c_skip X(t) + c_out out``
+    and ``v_hat = (X(t) - X0_hat) / t`` (exact for the straight path; ``t >= 0.01`` in training and
+    ``t >= 1/K`` in the sampler).
+    """
+    if param == "velocity":
+        return out
+    if param != "edm":
+        raise ValueError(f"unknown output parametrisation {param!r}; use velocity | edm")
+    c_skip, c_out = edm_coeffs(t, sigma_data)
+    x0_hat = c_skip * x_t.float() + c_out * out.float()
+    return ((x_t.float() - x0_hat) / t.float().reshape(-1, 1, 1).clamp_min(1e-4)).to(out.dtype)
+
+
+def loss_weight(t: Tensor, param: str = "velocity", sigma_data: float = 0.25) -> Tensor:
+    """Per-sample weight ``(B,)`` that turns the velocity MSE into the parametrisation's own loss.
+
+    ``"velocity"``: 1. ``"edm"``: ``t^2 / c_out^2``, i.e. the MSE of the network output against its
+    unit-variance target (equal difficulty at every t)."""
+    if param == "velocity":
+        return torch.ones_like(t, dtype=torch.float32)
+    _, c_out = edm_coeffs(t, sigma_data)
+    return (t.float() ** 2 / c_out.reshape(-1) ** 2)
+
+
+# --------------------------------------------------------------------------------------------------
 # loss
 # --------------------------------------------------------------------------------------------------
 
@@ -144,6 +196,7 @@ def cfm_loss(
     *,
     anchor_in_loss: bool = True,
     mask: Tensor | None = None,
+    weight: Tensor | None = None,
 ) -> tuple[Tensor, dict[str, Tensor]]:
     """Flow-matching MSE for one batch.
 
@@ -157,6 +210,7 @@ def cfm_loss(
             mean over all ``M`` rows, so the network also learns the null field on Q). ``False``: mean
             over the T rows only (the Q outputs are then unconstrained; the sampler resets them anyway).
         mask: optional ``(B, M)`` bool, False rows (e.g. padding duplicates) excluded from every mean.
+        weight: optional ``(B,)`` per-sample weights of the squared error (:func:`loss_weight`).
 
     Returns:
         ``(loss, parts)``: ``loss`` scalar float32 with grad; ``parts`` detached scalars: ``loss``,
@@ -173,6 +227,8 @@ def cfm_loss(
     if v_hat.shape != v.shape:
         raise ValueError(f"model_fn returned {tuple(v_hat.shape)}, expected {tuple(v.shape)}")
     err = (v_hat - v.float()) ** 2  # (B, M, 3)
+    if weight is not None:
+        err = err * weight.float().reshape(-1, 1, 1)
     mq = mask[:, :n_query] if mask is not None else None
     mt = mask[:, n_query:] if mask is not None else None
     loss_t = _masked_mean(err[:, n_query:], mt)

@@ -96,6 +96,11 @@ class DiTConfig:
     qk_norm: str = "rms"  # "rms" | "layer" | "none"
     dropout: float = 0.0
     grad_checkpoint: bool = False
+    # how the network output is read (``flose.flow.cfm.output_to_velocity``): ``"velocity"`` (RPF / the
+    # paper: the output is v itself) or ``"edm"`` (the output is a unit-variance correction of the
+    # optimal linear x0 estimate, Karras et al. 2022; trains much faster, see cfm.edm_coeffs)
+    param: str = "velocity"
+    sigma_data: float = 0.25  # per-axis RMS of T^r in the normalised frame (edm only)
 
     PRESETS = ("cpu", "paper", "tiny")
 
@@ -106,7 +111,8 @@ class DiTConfig:
         ``"tiny"``: width 32, 1 layer, 2 heads, for unit tests."""
         table = {
             "paper": dict(width=512, depth=6, heads=8),
-            "cpu": dict(width=128, depth=4, heads=4),
+            # edm output: ~10x faster convergence than velocity in benchmarks/bench_param.py (toy, 600 steps)
+            "cpu": dict(width=128, depth=4, heads=4, param="edm"),
             "tiny": dict(width=32, depth=1, heads=2, time_freq_dim=32),
         }
         if name not in table:
@@ -118,6 +124,8 @@ class DiTConfig:
             raise ValueError(f"width {self.width} not divisible by heads {self.heads}")
         if self.qk_norm not in ("rms", "layer", "none"):
             raise ValueError(f"qk_norm must be rms|layer|none, got {self.qk_norm!r}")
+        if self.param not in ("velocity", "edm"):
+            raise ValueError(f"param must be velocity|edm, got {self.param!r}")
 
     @property
     def hidden(self) -> tuple[int, ...]:
@@ -451,8 +459,10 @@ class FlowDiT(nn.Module):
     def velocity_fn(self, cond: FlowCondition) -> Callable[[Tensor, Tensor], Tensor]:
         """``model_fn(x_t, t) -> v_hat`` bound to a prepared condition (for ``cfm_loss`` / ``euler_sample``)."""
 
+        from flose.flow.cfm import output_to_velocity
+
         def fn(x_t: Tensor, t: Tensor) -> Tensor:
-            return self(x_t, t, cond)
+            return output_to_velocity(self(x_t, t, cond), x_t, t, self.config.param, self.config.sigma_data)
 
         return fn
 

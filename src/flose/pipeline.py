@@ -1,0 +1,334 @@
+"""Inference: one RGB-D observation of a known object -> its 6D pose (the paper's steps 1-9).
+
+:class:`PoseEstimator` holds a trained model (a run directory of ``flose train``, or the checkpoint that
+ships with the package) and turns :class:`PoseRequest` s into :class:`PoseEstimate` s:
+
+==============  ============================================================================================
+stage           what happens (times are reported per object under these names)
+==============  ============================================================================================
+``lift``        mask pixels with valid depth -> target cloud T (camera frame, mm) + normals
+``appearance``  frozen appearance backend on the barycentre crop -> S^T (PCA to F); S^Q per object is
+                computed once (multi-view renders) and cached on disk
+``encoder``     overlap-aware encoder Phi on (Q, T) -> O; fusion F = norm(norm(O) + norm(S)); the flow's
+                condition (features + positional encoding) is prepared once per object
+``flow``        K Euler steps from noise (t = 1) to data (t = 0) -> T_hat, T in the model frame
+``solver``      RANSAC (minimal sets of 3, Kabsch) on (T, T_hat) + ICP of T against the model, then inverted
+==============  ============================================================================================
+
+All requests given to one :meth:`PoseEstimator.estimate` call go through the networks as one batch and
+through the solver as one batched RANSAC. Poses follow ``flose.conventions``: model -> camera, mm.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from flose.data.samples import QuerySet, lift_target, make_sample
+from flose.data.types import Camera, ObjectModel
+from flose.errors import FloseInputError
+from flose.registration import solve_pose_batch
+from flose.registration.types import ModelIndex, SolverParams
+
+STAGES = ("lift", "appearance", "encoder", "flow", "solver")
+DEFAULT_CHECKPOINT = Path(__file__).parent / "assets" / "default_model"
+
+
+def mesh_fingerprint(model: ObjectModel) -> str:
+    """Identity of a mesh for "was this checkpoint trained on this object?": a hash of the vertices
+    (rounded to 0.01 mm) and faces. Robust to re-reading the same PLY; any edit of the mesh changes it."""
+    h = hashlib.sha256()
+    h.update(np.round(np.asarray(model.vertices, dtype=np.float64), 2).astype(np.float32).tobytes())
+    h.update(np.asarray(model.faces, dtype=np.int32).tobytes())
+    return h.hexdigest()[:16]
+
+
+@dataclass
+class PoseRequest:
+    """One object instance to estimate (the typed input of the pipeline).
+
+    depth: (H, W) float32 **mm** (0 = missing; multiply a BOP depth PNG by ``camera.depth_scale`` first, as
+        :meth:`flose.data.bop.BopDataset.frame` does). rgb: (H, W, 3) uint8 or None (needed by the
+        appearance features unless the model was trained without them).
+    camera: intrinsics K (3x3, px). model: the object's mesh (mm); diameter in mm.
+    mask: (H, W) bool visible-object mask, or None with ``box`` = (x, y, w, h) px: the mask is then the box's
+        pixels whose depth is within half a diameter of the box's central depth (a coarse fallback).
+    score: detection confidence (multiplied into the pose score). key: free-form id (e.g. scene/image/gt).
+    """
+
+    depth: np.ndarray
+    camera: Camera
+    model: ObjectModel
+    diameter: float
+    rgb: np.ndarray | None = None
+    mask: np.ndarray | None = None
+    box: tuple[int, int, int, int] | None = None
+    score: float = 1.0
+    key: object = None
+
+
+@dataclass
+class PoseEstimate:
+    """The typed output: model -> camera pose in mm and what the pipeline saw.
+
+    R (3,3), t (3,) mm; score in [0, 1] (inlier ratio of the final pose x detection score); ok False when no
+    pose could be computed (``message`` says why; R, t are then a centroid fallback). times: seconds per stage
+    (:data:`STAGES`) for this object (batched stages split evenly) and ``total``.
+    T_mm (N,3) the target points (camera frame), T_hat_mm (N,3) the flow's estimate of them in the model frame.
+    """
+
+    obj_id: int
+    R: np.ndarray
+    t: np.ndarray
+    score: float
+    ok: bool
+    message: str
+    inlier_ratio: float
+    fitness: float
+    times: dict
+    T_mm: np.ndarray
+    T_hat_mm: np.ndarray
+    key: object = None
+
+    def to_json(self) -> dict:
+        return {"obj_id": int(self.obj_id), "R": np.asarray(self.R).reshape(9).tolist(),
+                "t": np.asarray(self.t).reshape(3).tolist(), "score": float(self.score), "ok": bool(self.ok),
+                "message": self.message, "inlier_ratio": float(self.inlier_ratio), "fitness": float(self.fitness),
+                "times_s": {k: float(v) for k, v in self.times.items()}, "units": "mm, model->camera, R row-major"}
+
+
+@dataclass
+class _ObjectState:
+    qs: QuerySet
+    index: ModelIndex
+    fingerprint: str
+    trained: bool
+
+
+def mask_from_box(depth: np.ndarray, box, diameter: float) -> np.ndarray:
+    """Coarse object mask from a box (x, y, w, h): box pixels with depth within diameter / 2 of the median
+    depth of the box's central third."""
+    H, W = depth.shape
+    x, y, w, h = (int(round(v)) for v in box)
+    x0, y0, x1, y1 = max(x, 0), max(y, 0), min(x + w, W), min(y + h, H)
+    m = np.zeros((H, W), dtype=bool)
+    if x1 <= x0 or y1 <= y0:
+        return m
+    sub = depth[y0:y1, x0:x1]
+    cy0, cy1 = y0 + (y1 - y0) // 3, y0 + 2 * (y1 - y0) // 3 + 1
+    cx0, cx1 = x0 + (x1 - x0) // 3, x0 + 2 * (x1 - x0) // 3 + 1
+    centre = depth[cy0:cy1, cx0:cx1]
+    v = centre[centre > 0]
+    if v.size == 0:
+        return m
+    med = float(np.median(v))
+    m[y0:y1, x0:x1] = (sub > 0) & (np.abs(sub - med) < 0.5 * diameter)
+    return m
+
+
+class PoseEstimator:
+    """A trained Flose model ready to estimate poses.
+
+    checkpoint: a ``flose train`` run directory, or None for the packaged default
+    (:data:`DEFAULT_CHECKPOINT`). steps: Euler steps K. solver: a :func:`flose.registration.solve_pose`
+    method (``ransac+icp`` default). params: solver settings (paper defaults, mm). hypotheses: flow samples
+    per object (different noise); the pose with the highest ICP fitness wins (1 = the paper).
+    cache_dir: where per-object query features are cached (default: ``RUN/features`` when writable, else
+    ``~/.cache/flose/features``). threads: torch CPU threads (None: leave torch's setting).
+    """
+
+    def __init__(self, checkpoint: str | Path | None = None, steps: int = 10, solver: str = "ransac+icp",
+                 params: SolverParams | None = None, hypotheses: int = 1, device: str = "cpu", seed: int = 0,
+                 cache_dir: str | Path | None = None, threads: int | None = None, allow_unseen: bool = False):
+        from flose.features.appearance import PCAProjector
+        from flose.train import load_model
+
+        if threads:
+            torch.set_num_threads(int(threads))
+        self.run_dir = Path(checkpoint) if checkpoint is not None else DEFAULT_CHECKPOINT
+        if not (self.run_dir / "config.json").is_file():
+            if checkpoint is None:
+                raise FloseInputError(self.run_dir, "the packaged default checkpoint is missing",
+                                      "reinstall flose, or pass --checkpoint RUN_DIR of a `flose train` run")
+        self.device = torch.device(device)
+        self.model, self.cfg = load_model(self.run_dir, device=self.device)
+        self.model.eval()
+        self.steps, self.solver, self.hypotheses, self.seed = int(steps), solver, max(1, int(hypotheses)), int(seed)
+        self.params = params or SolverParams()
+        self.allow_unseen = allow_unseen
+        self.backend = None
+        self.pca = None
+        if self.cfg.use_appearance:
+            from flose.features.appearance import make_backend
+
+            self.backend = make_backend(self.cfg.appearance)
+            self.pca = PCAProjector.load(self.run_dir / "pca.safetensors")
+        self.cache_dir = Path(cache_dir) if cache_dir is not None else self._default_cache()
+        info = {}
+        p = self.run_dir / "objects.json"
+        if p.is_file():
+            info = json.loads(p.read_text())
+        self.trained_fingerprints = {v: int(k) for k, v in info.get("fingerprints", {}).items()}
+        self._objects: dict[str, _ObjectState] = {}
+
+    def _default_cache(self) -> Path:
+        d = self.run_dir / "features"
+        try:
+            d.mkdir(parents=True, exist_ok=True)
+            if os.access(d, os.W_OK):
+                return d
+        except OSError:
+            pass
+        key = hashlib.sha256(str(self.run_dir.resolve()).encode()).hexdigest()[:12]
+        return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "flose" / "features" / key
+
+    # ---- query side (once per object)
+    def covers(self, model: ObjectModel) -> bool:
+        """True when the checkpoint was trained on this exact mesh (always True for runs without fingerprints)."""
+        return not self.trained_fingerprints or mesh_fingerprint(model) in self.trained_fingerprints
+
+    def prepare_object(self, model: ObjectModel, diameter: float) -> _ObjectState:
+        """Dense query sample, its appearance features (cached on disk) and the ICP index, once per mesh."""
+        fp = mesh_fingerprint(model)
+        if fp in self._objects:
+            return self._objects[fp]
+        trained = not self.trained_fingerprints or fp in self.trained_fingerprints
+        if not trained and not self.allow_unseen:
+            raise FloseInputError(model.path, f"object {model.obj_id}: this checkpoint ({self.run_dir}) was not trained on this mesh",
+                                  "train one on your objects (`flose train --dataset DIR`), or pass --allow-unseen to try anyway")
+        qs = QuerySet.build(model, diameter, self.cfg.query_points, seed=self.cfg.train.seed)
+        if self.backend is not None:
+            from flose.features.appearance import query_features
+
+            raw = query_features(self.backend, model, qs.points, n_views=self.cfg.appearance_views,
+                                 cache_dir=self.cache_dir).features
+            qs.features = self.pca.transform(raw).astype(np.float32)
+        st = _ObjectState(qs, ModelIndex.of(qs.points, qs.normals), fp, trained)
+        self._objects[fp] = st
+        return st
+
+    # ---- the pipeline
+    def estimate(self, requests: list[PoseRequest], progress=None) -> list[PoseEstimate]:
+        """Estimate every request (one batch through the networks and the solver)."""
+        if not requests:
+            return []
+        n = len(requests)
+        times = {k: 0.0 for k in STAGES}
+        t0 = time.perf_counter()
+        states = [self.prepare_object(r.model, r.diameter) for r in requests]
+        prep = time.perf_counter() - t0  # query side: ~0 once cached
+        samples, errors = [], {}
+        ta = time.perf_counter()
+        clouds = []
+        for i, r in enumerate(requests):
+            try:
+                clouds.append(self._lift(r))
+            except FloseInputError as e:
+                errors[i] = e.problem if hasattr(e, "problem") else str(e)
+                clouds.append(None)
+        times["lift"] = time.perf_counter() - ta
+        ta = time.perf_counter()
+        for i, (r, tc) in enumerate(zip(requests, clouds)):
+            if tc is None:
+                continue
+            if self.backend is not None:
+                from flose.features.appearance import target_features
+
+                if r.rgb is None:
+                    raise FloseInputError(None, "this model uses appearance features but the request has no RGB image",
+                                          "pass rgb, or use a checkpoint trained with --no-appearance")
+                tc.features = self.pca.transform(target_features(self.backend, r.rgb, tc.mask, tc.pixels)).astype(np.float32)
+        times["appearance"] = time.perf_counter() - ta
+        valid = [i for i in range(n) if clouds[i] is not None]
+        results: list[PoseEstimate | None] = [None] * n
+        if valid:
+            for i in valid:
+                rng = np.random.default_rng([self.seed, i])
+                samples.append(make_sample(states[i].qs, clouds[i], self.cfg.n_points, rng))
+            from flose.model import collate
+
+            H = self.hypotheses
+            batch = collate([s for s in samples for _ in range(H)], self.cfg.feat_dim, self.device)
+            with torch.no_grad():
+                te = time.perf_counter()
+                cond = self.model.condition(batch)
+                times["encoder"] = time.perf_counter() - te
+                tf = time.perf_counter()
+                t_hat = self.flow_samples(batch, cond, [s for s in samples for _ in range(H)],
+                                          [requests[i] for i in valid for _ in range(H)])
+                times["flow"] = time.perf_counter() - tf
+            ts = time.perf_counter()
+            items, diams = [], []
+            for j, i in enumerate(valid):
+                s = samples[j]
+                T_mm = s.norm.target_to_mm(s.t)
+                for h in range(H):
+                    items.append((T_mm, s.norm.query_to_mm(t_hat[j * H + h]), states[i].index))
+                    diams.append(requests[i].diameter)
+            sols = solve_pose_batch(items, self.solver, params=self.params, diameters=diams)
+            times["solver"] = time.perf_counter() - ts
+            for j, i in enumerate(valid):
+                cand = sols[j * H:(j + 1) * H]
+                best = max(range(H), key=lambda h: (cand[h].ok, cand[h].fitness, cand[h].inlier_ratio))
+                sol = cand[best]
+                R, t = sol.model_to_camera()
+                results[i] = PoseEstimate(
+                    obj_id=int(requests[i].model.obj_id), R=R, t=t,
+                    score=float(sol.inlier_ratio) * float(requests[i].score) if sol.ok else 0.0,
+                    ok=bool(sol.ok), message=sol.message, inlier_ratio=float(sol.inlier_ratio), fitness=float(sol.fitness),
+                    times={}, T_mm=items[j * H + best][0], T_hat_mm=items[j * H + best][1], key=requests[i].key)
+        per = {k: v / max(1, len(valid)) for k, v in times.items()}
+        per["lift"] = times["lift"] / n
+        total = time.perf_counter() - t0
+        for i in range(n):
+            if results[i] is None:
+                r = requests[i]
+                results[i] = PoseEstimate(int(r.model.obj_id), np.eye(3), np.zeros(3), 0.0, False, errors.get(i, "no pose"),
+                                          0.0, 0.0, {}, np.zeros((0, 3)), np.zeros((0, 3)), key=r.key)
+            results[i].times = {**per, "query_prep": prep / n, "total": total / n}
+        return results
+
+    def flow_samples(self, batch: dict, cond, samples: list, requests: list) -> np.ndarray:
+        """K-step Euler sampling: ``T_hat`` (B, N, 3) float32 in each sample's normalised query frame.
+
+        The one place the flow model runs at inference; a diagnostic subclass may override it (e.g. with an
+        oracle that returns the ground truth, to measure everything but the flow)."""
+        g = torch.Generator(device="cpu").manual_seed(self.seed)
+        return self.model.sample(batch, self.steps, generator=g, cond=cond).float().cpu().numpy()
+
+    def _lift(self, r: PoseRequest):
+        depth = np.asarray(r.depth, dtype=np.float32)
+        if depth.ndim != 2:
+            raise FloseInputError(None, f"depth must be (H, W), got {depth.shape}", "pass a single-channel depth map in mm")
+        if r.mask is not None:
+            mask = np.asarray(r.mask, dtype=bool)
+        elif r.box is not None:
+            mask = mask_from_box(depth, r.box, r.diameter)
+        else:
+            raise FloseInputError(None, "a request needs a mask or a box", "pass mask= (H,W) bool or box=(x, y, w, h)")
+        tc = lift_target(depth, r.camera.K, mask, min_points=16, where=str(r.key) if r.key is not None else "")
+        tc.mask = mask
+        return tc
+
+
+@dataclass
+class StageTimes:
+    """Accumulates per-stage seconds over many objects (for reports)."""
+
+    sums: dict = field(default_factory=lambda: {k: 0.0 for k in (*STAGES, "query_prep", "total")})
+    n: int = 0
+
+    def add(self, est: PoseEstimate) -> None:
+        for k in self.sums:
+            self.sums[k] += float(est.times.get(k, 0.0))
+        self.n += 1
+
+    def mean(self) -> dict:
+        return {k: v / max(1, self.n) for k, v in self.sums.items()}

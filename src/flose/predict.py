@@ -1,0 +1,255 @@
+"""Runners around :class:`flose.pipeline.PoseEstimator`: a BOP split -> results CSV, and a user's example folder.
+
+BOP split (``flose predict --dataset DIR --split test --out FILE.csv``)
+    Targets from ``test_targets_bop19.json`` (or every GT instance when the file is absent). Masks from the
+    GT ``mask_visib`` (``masks="gt"``, one estimate per annotated instance) or from a BOP detections JSON
+    (``detections=FILE``: the ``2 x inst_count`` best-scored detections per target). One image at a time;
+    every finished image is appended to ``FILE.csv.partial.jsonl`` so an interrupted run resumes where it
+    stopped (``resume=True``); the CSV itself is written atomically at the end, with one time per image.
+
+Example folder (``flose predict --input DIR``), the megapose habit::
+
+    DIR/rgb.png  depth.png  camera.json {"cam_K": [...9], "depth_scale": 1.0}  model.ply (mm)
+        mask.png  (or  inputs.json {"box": [x, y, w, h]})   optional object.json {"obj_id": 1, "diameter": mm}
+
+-> ``OUT/pose.json`` (R row-major, t mm, score, per-stage seconds), ``OUT/overlay.png``, ``OUT/scene.ply``
+(the observed points in grey-to-colour plus the posed model's vertices in red, camera frame, mm).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+from flose.data.bop import BopDataset, parse_camera, read_detections, write_results_csv
+from flose.data.io import atomic_write_bytes, read_depth, read_json, read_mask, read_rgb, write_json, write_png
+from flose.data.types import Estimate
+from flose.errors import FloseInputError
+from flose.pipeline import PoseEstimate, PoseEstimator, PoseRequest, StageTimes
+
+
+# ------------------------------------------------------------------------------------------ BOP split
+def _image_requests(ds: BopDataset, split: str, sc: int, im: int, targets: list, masks: str, dets: dict | None):
+    info = ds.models_info
+    fr = ds.frame(split, sc, im, rgb=True, depth=True, masks="mask_visib" if masks == "gt" else None)
+    reqs = []
+    for tg in targets:
+        if tg.obj_id not in info:
+            raise FloseInputError(ds.root / "models" / "models_info.json", f"object {tg.obj_id} of the targets is not in models_info",
+                                  "use the dataset's own targets file")
+        model = ds.model(tg.obj_id)
+        if dets is None:
+            for g in fr.gts:
+                if g.obj_id != tg.obj_id:
+                    continue
+                m = fr.masks_visib.get(g.gt_id)
+                if m is None or not m.any():
+                    continue
+                reqs.append(PoseRequest(depth=fr.depth, camera=fr.camera, model=model, diameter=info[tg.obj_id].diameter,
+                                        rgb=fr.rgb, mask=m, key=(sc, im, tg.obj_id, g.gt_id)))
+        else:
+            cand = sorted((d for d in dets.get((sc, im), []) if d.obj_id == tg.obj_id), key=lambda d: -d.score)
+            for k, d in enumerate(cand[: 2 * tg.inst_count]):
+                reqs.append(PoseRequest(depth=fr.depth, camera=fr.camera, model=model, diameter=info[tg.obj_id].diameter,
+                                        rgb=fr.rgb, mask=d.mask, box=None if d.mask is not None else tuple(d.bbox),
+                                        score=float(d.score), key=(sc, im, tg.obj_id, f"det{k}")))
+    return fr, reqs
+
+
+def check_coverage(est: PoseEstimator, ds: BopDataset, obj_ids) -> list[int]:
+    """Object ids of ``ds`` whose meshes the checkpoint was not trained on."""
+    return [o for o in sorted(set(obj_ids)) if not est.covers(ds.model(o))]
+
+
+def predict_dataset(est: PoseEstimator, dataset: str | Path, split: str, out_csv: str | Path, *,
+                    masks: str = "gt", detections: str | Path | None = None,
+                    targets_filename: str = "test_targets_bop19.json", resume: bool = True, progress: bool = True,
+                    max_images: int | None = None, overlays_dir: str | Path | None = None) -> dict:
+    """Estimate every target of a BOP split; write the results CSV; return a summary (counts, stage times)."""
+    ds = BopDataset(dataset)
+    out_csv = Path(out_csv)
+    if masks not in ("gt", "detections"):
+        raise FloseInputError(None, f"unknown mask source {masks!r}", "use gt (mask_visib) or detections (with --detections FILE)")
+    dets = None
+    if detections is not None:
+        dets = read_detections(detections)
+        masks = "detections"
+    elif masks == "detections":
+        raise FloseInputError(None, "--masks detections needs --detections FILE.json", "pass the BOP detections file")
+    by_image = defaultdict(list)
+    for tg in ds.targets(split, targets_filename):
+        by_image[(tg.scene_id, tg.im_id)].append(tg)
+    images = sorted(by_image)
+    if max_images:
+        images = images[:max_images]
+    missing = check_coverage(est, ds, [tg.obj_id for k in images for tg in by_image[k]])
+    if missing and not est.allow_unseen:
+        raise FloseInputError(ds.root / "models", f"the checkpoint {est.run_dir} was not trained on objects {missing} of this dataset",
+                              "train a model on this dataset (`flose train --dataset ...`) or pass --allow-unseen")
+    # one-off per object (multi-view query features, cached on disk): done before the timed images, as BOP
+    # onboarding; reported separately
+    t_prep = time.perf_counter()
+    for o in sorted({tg.obj_id for k in images for tg in by_image[k]}):
+        est.prepare_object(ds.model(o), ds.models_info[o].diameter)
+    t_prep = time.perf_counter() - t_prep
+    partial = out_csv.with_name(out_csv.name + ".partial.jsonl")
+    done: dict[tuple[int, int], list] = {}
+    if resume and partial.is_file():
+        good = []
+        for line in partial.read_text().splitlines():
+            try:
+                rec = json.loads(line)
+            except json.JSONDecodeError:
+                continue  # a line cut by an interruption: that image is redone
+            done[(rec["scene_id"], rec["im_id"])] = rec["rows"]
+            good.append(line)
+        # drop the cut line before appending (atomic rewrite of the complete records)
+        atomic_write_bytes(partial, "".join(x + "\n" for x in good).encode())
+    elif partial.exists():
+        partial.unlink()
+    todo = [k for k in images if k not in done]
+    stage = StageTimes()
+    it = todo
+    if progress:
+        from tqdm import tqdm
+
+        it = tqdm(todo, desc="predict", unit="img")
+    renderer = None
+    n_fail = 0
+    partial.parent.mkdir(parents=True, exist_ok=True)
+    with open(partial, "a") as fh:
+        for sc, im in it:
+            fr, reqs = _image_requests(ds, split, sc, im, by_image[(sc, im)], masks, dets)
+            t0 = time.perf_counter()
+            ests = est.estimate(reqs)
+            dt = time.perf_counter() - t0
+            rows = []
+            for r, e in zip(reqs, ests):
+                stage.add(e)
+                n_fail += 0 if e.ok else 1
+                rows.append({"obj_id": r.key[2], "score": e.score, "R": e.R.reshape(9).tolist(), "t": e.t.tolist(), "ok": e.ok})
+            fh.write(json.dumps({"scene_id": sc, "im_id": im, "time": dt, "rows": rows}) + "\n")
+            fh.flush()
+            done[(sc, im)] = [dict(r, time=dt) for r in rows]
+            if overlays_dir is not None:
+                from flose.geometry.render import Renderer
+                from flose.viz import overlay_poses
+
+                if renderer is None:
+                    renderer = Renderer({o: ds.model(o) for o in ds.models_info})
+                poses = [(r.key[2], e.R, e.t, None) for r, e in zip(reqs, ests) if e.ok]
+                write_png(Path(overlays_dir) / f"{sc:06d}_{im:06d}.png", overlay_poses(fr.rgb, fr.depth, fr.camera.K, poses, renderer))
+    # the final CSV: every image in order (resumed ones with their recorded times)
+    recs = {}
+    for line in partial.read_text().splitlines():
+        try:
+            rec = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        recs[(rec["scene_id"], rec["im_id"])] = rec
+    estimates = []
+    for key in images:
+        rec = recs.get(key)
+        if rec is None:
+            continue
+        for r in rec["rows"]:
+            estimates.append(Estimate(key[0], key[1], int(r["obj_id"]), float(r["score"]), np.asarray(r["R"]).reshape(3, 3),
+                                      np.asarray(r["t"]), float(rec["time"])))
+    write_results_csv(out_csv, estimates)
+    partial.unlink()
+    return {"images": len(images), "resumed_images": len(images) - len(todo), "estimates": len(estimates),
+            "failed": n_fail, "mean_seconds_per_object": stage.mean(), "objects_timed": stage.n,
+            "mean_seconds_per_image": float(np.mean([recs[k]["time"] for k in images if k in recs])) if recs else 0.0,
+            "object_preparation_s": t_prep, "csv": str(out_csv)}
+
+
+# ------------------------------------------------------------------------------------------ example folder
+def write_points_ply(path: str | Path, xyz: np.ndarray, rgb: np.ndarray) -> None:
+    """Binary little-endian PLY of coloured points (mm), written atomically."""
+    xyz = np.asarray(xyz, dtype="<f4").reshape(-1, 3)
+    rgb = np.asarray(rgb, dtype=np.uint8).reshape(-1, 3)
+    rec = np.empty(len(xyz), dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("r", "u1"), ("g", "u1"), ("b", "u1")])
+    rec["x"], rec["y"], rec["z"] = xyz.T
+    rec["r"], rec["g"], rec["b"] = rgb.T
+    head = ("ply\nformat binary_little_endian 1.0\n"
+            f"element vertex {len(rec)}\nproperty float x\nproperty float y\nproperty float z\n"
+            "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n").encode()
+    atomic_write_bytes(path, head + rec.tobytes())
+
+
+def load_example(in_dir: str | Path) -> PoseRequest:
+    """Read a user's example folder (see the module docstring) into a :class:`PoseRequest`."""
+    from flose.data.mesh import load_model
+    from flose.data.objects import compute_model_info
+    from flose.data.types import Symmetries
+
+    d = Path(in_dir)
+    if not d.is_dir():
+        raise FloseInputError(d, "input folder not found", "pass a folder with rgb.png, depth.png, camera.json, model.ply, mask.png")
+    cam_p = d / "camera.json"
+    if not cam_p.is_file():
+        raise FloseInputError(cam_p, "camera.json missing", 'write {"cam_K": [fx,0,cx,0,fy,cy,0,0,1], "depth_scale": 1.0}')
+    rgb = read_rgb(d / "rgb.png") if (d / "rgb.png").is_file() else None
+    cam = parse_camera(read_json(cam_p, "camera.json"), cam_p)
+    depth = read_depth(d / "depth.png", cam.depth_scale)
+    H, W = depth.shape
+    cam = type(cam)(K=cam.K, width=W, height=H, depth_scale=cam.depth_scale)
+    if rgb is not None and rgb.shape[:2] != depth.shape:
+        raise FloseInputError(d / "rgb.png", f"rgb {rgb.shape[:2]} and depth {depth.shape} differ in size", "register the depth to the RGB image")
+    valid = depth[depth > 0]
+    if valid.size and float(np.median(valid)) < 20.0:
+        raise FloseInputError(d / "depth.png", f"median depth is {float(np.median(valid)):.3g} mm: the units look like metres",
+                              "set depth_scale in camera.json so that png * depth_scale is in mm")
+    model_p = next((d / n for n in ("model.ply", "model.obj", "mesh.ply", "mesh.obj") if (d / n).is_file()), None)
+    if model_p is None:
+        raise FloseInputError(d / "model.ply", "object mesh missing", "copy the object's mesh (mm) as model.ply")
+    obj = read_json(d / "object.json", "object.json") if (d / "object.json").is_file() else {}
+    model = load_model(model_p, int(obj.get("obj_id", 1)))
+    diameter = float(obj.get("diameter") or compute_model_info(model, Symmetries()).diameter)
+    if diameter < 5.0:
+        raise FloseInputError(model_p, f"mesh is {diameter:.3g} units across: it looks like metres", "scale the mesh to millimetres")
+    mask = box = None
+    if (d / "mask.png").is_file():
+        mask = read_mask(d / "mask.png", depth.shape)
+        if not mask.any():
+            raise FloseInputError(d / "mask.png", "mask is empty", "the object's pixels must be non-zero")
+    elif (d / "inputs.json").is_file():
+        box = read_json(d / "inputs.json", "inputs.json").get("box")
+        if box is None or len(box) != 4:
+            raise FloseInputError(d / "inputs.json", "box missing or not [x, y, w, h]", 'write {"box": [x, y, w, h]} in pixels')
+    else:
+        raise FloseInputError(d / "mask.png", "no mask.png and no inputs.json with a box", "add the object's mask or a box")
+    return PoseRequest(depth=depth, camera=cam, model=model, diameter=diameter, rgb=rgb, mask=mask, box=box, key=str(d))
+
+
+def predict_example(est: PoseEstimator, in_dir: str | Path, out_dir: str | Path) -> PoseEstimate:
+    """Estimate the pose in an example folder; write pose.json, overlay.png and scene.ply to ``out_dir``."""
+    from flose.geometry.camera import depth_to_points
+    from flose.geometry.render import Renderer
+    from flose.viz import overlay_poses
+
+    req = load_example(in_dir)
+    e = est.estimate([req])[0]
+    out = Path(out_dir)
+    write_json(out / "pose.json", {**e.to_json(), "input": str(Path(in_dir).resolve()), "checkpoint": str(est.run_dir),
+                                   "steps": est.steps, "solver": est.solver})
+    oid = int(req.model.obj_id)
+    if e.ok:
+        img = overlay_poses(req.rgb, req.depth, req.camera.K, [(oid, e.R, e.t, None)], Renderer({oid: req.model}))
+    else:
+        from flose.viz import grey_background
+
+        img = grey_background(req.rgb, req.depth, req.depth.shape)
+    write_png(out / "overlay.png", img)
+    pts, pix = depth_to_points(req.depth, req.camera.K, req.depth > 0)
+    step = max(1, len(pts) // 200_000)
+    pts, pix = pts[::step], pix[::step]
+    col = req.rgb[pix[:, 1], pix[:, 0]] if req.rgb is not None else np.full((len(pts), 3), 160, np.uint8)
+    mv = req.model.vertices @ e.R.T + e.t
+    write_points_ply(out / "scene.ply", np.concatenate([pts, mv]),
+                     np.concatenate([col, np.tile(np.array([[255, 0, 0]], np.uint8), (len(mv), 1))]))
+    return e

@@ -1,0 +1,189 @@
+"""Inference pipeline: PoseEstimator, `flose predict` on a BOP split and on an example folder.
+
+The learned flow of a 4-step tiny model is meaningless, so the pose *accuracy* of everything but the flow is
+checked with an oracle flow (the ground truth T^r with 30 % of the rows replaced by outliers): it must give
+near-perfect BOP scores, which pins down every frame, unit and inversion between lifting and the CSV.
+"""
+
+import json
+import shutil
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from flose.cli import main
+from flose.config import FloseConfig
+from flose.data.bop import BopDataset, read_results_csv
+from flose.data.io import write_json, write_png
+from flose.data.synth import SynthConfig, generate_dataset
+from flose.errors import FloseInputError
+from flose.eval.evaluate import evaluate_results
+from flose.pipeline import PoseEstimator, PoseRequest, mask_from_box, mesh_fingerprint
+from flose.predict import load_example, predict_dataset, predict_example
+from flose.train import train
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory):
+    root = tmp_path_factory.mktemp("pipe")
+    data = root / "synth"
+    generate_dataset(data, scenes=1, images_per_scene=3, seed=11, splits=("train_pbr", "test"),
+                     config=SynthConfig(width=320, height=240), progress=False)
+    run = root / "run"
+    train(FloseConfig.preset_config("tiny"), data, "train_pbr", run, progress=False)
+    return data, run
+
+
+class OracleEstimator(PoseEstimator):
+    """The flow replaced by the GT (T^r) with 30 % of the rows moved to random places (outliers)."""
+
+    gt: dict = {}
+
+    def flow_samples(self, batch, cond, samples, requests):
+        rng = np.random.default_rng(0)
+        out = []
+        for s, r in zip(samples, requests):
+            R, t = self.gt[r.key]
+            T_mm = s.norm.target_to_mm(s.t)
+            x = s.norm.query((T_mm - t) @ R)
+            bad = rng.random(len(x)) < 0.3
+            x[bad] = rng.normal(0, 0.3, size=(int(bad.sum()), 3))
+            out.append(x)
+        return np.stack(out).astype(np.float32)
+
+
+def test_oracle_flow_gives_near_perfect_bop_scores(setup, tmp_path):
+    data, run = setup
+    ds = BopDataset(data)
+    est = OracleEstimator(run, steps=2)
+    est.gt = {(sc, im, g.obj_id, g.gt_id): (g.R, g.t) for sc in ds.scene_ids("test")
+              for im, gts in ds.scene_gt("test", sc).items() for g in gts}
+    csv = tmp_path / "oracle_synth-test.csv"
+    summary = predict_dataset(est, data, "test", csv, progress=False)
+    assert summary["estimates"] > 0 and summary["failed"] == 0
+    scores = evaluate_results(data, "test", csv, progress=False)
+    assert scores["bop19_average_recall_mssd"] > 0.9, scores
+    assert scores["bop19_average_recall"] > 0.8, scores
+    # per-stage times are reported for every object
+    assert set(summary["mean_seconds_per_object"]) >= {"lift", "appearance", "encoder", "flow", "solver", "total"}
+
+
+def test_predict_csv_is_valid_with_one_time_per_image_and_resumes(setup, tmp_path, monkeypatch):
+    data, run = setup
+    est = PoseEstimator(run, steps=2)
+    csv = tmp_path / "flose_synth-test.csv"
+    s1 = predict_dataset(est, data, "test", csv, progress=False)
+    rows = read_results_csv(csv)
+    assert len(rows) == s1["estimates"] > 0
+    by_im = {}
+    for e in rows:
+        by_im.setdefault((e.scene_id, e.im_id), set()).add(e.time)
+        assert np.allclose(e.R @ e.R.T, np.eye(3), atol=1e-6)
+    assert all(len(v) == 1 for v in by_im.values())
+    assert "bop19_average_recall" in evaluate_results(data, "test", csv, progress=False)
+
+    # an interrupted run: the partial file holds the first image; resuming must not redo it
+    first = sorted(by_im)[0]
+    rec = {"scene_id": first[0], "im_id": first[1], "time": 1.25,
+           "rows": [{"obj_id": e.obj_id, "score": e.score, "R": e.R.reshape(9).tolist(), "t": e.t.tolist(), "ok": True}
+                    for e in rows if (e.scene_id, e.im_id) == first]}
+    csv2 = tmp_path / "resumed.csv"
+    (tmp_path / "resumed.csv.partial.jsonl").write_text(json.dumps(rec) + "\n" + '{"scene_id": 0, "im_')  # cut line
+    calls = []
+    orig = est.estimate
+    monkeypatch.setattr(est, "estimate", lambda reqs, **kw: calls.append(reqs[0].key[:2]) or orig(reqs))
+    s2 = predict_dataset(est, data, "test", csv2, progress=False)
+    assert s2["resumed_images"] == 1 and first not in calls and len(calls) == len(by_im) - 1
+    rows2 = read_results_csv(csv2)
+    assert len(rows2) == len(rows)
+    assert {e.time for e in rows2 if (e.scene_id, e.im_id) == first} == {1.25}
+    assert not (tmp_path / "resumed.csv.partial.jsonl").exists()
+
+
+def _example(data, out):
+    ds = BopDataset(data)
+    sc = ds.scene_ids("test")[0]
+    im = ds.image_ids("test", sc)[0]
+    fr = ds.frame("test", sc, im, masks="mask_visib")
+    g = max(fr.gts, key=lambda g: fr.masks_visib[g.gt_id].sum())
+    out.mkdir(parents=True, exist_ok=True)
+    shutil.copy(ds.find_image(ds.scene_dir("test", sc), "rgb", im), out / "rgb.png")
+    shutil.copy(ds.find_image(ds.scene_dir("test", sc), "depth", im), out / "depth.png")
+    write_json(out / "camera.json", {"cam_K": fr.camera.K.reshape(9).tolist(), "depth_scale": fr.camera.depth_scale})
+    write_png(out / "mask.png", fr.masks_visib[g.gt_id].astype(np.uint8) * 255)
+    shutil.copy(ds.root / "models" / f"obj_{g.obj_id:06d}.ply", out / "model.ply")
+    write_json(out / "object.json", {"obj_id": g.obj_id})
+    return g
+
+
+def test_example_folder_outputs(setup, tmp_path):
+    data, run = setup
+    _example(data, tmp_path / "ex")
+    e = predict_example(PoseEstimator(run, steps=2), tmp_path / "ex", tmp_path / "out")
+    pose = json.loads((tmp_path / "out" / "pose.json").read_text())
+    assert len(pose["R"]) == 9 and len(pose["t"]) == 3 and pose["units"].startswith("mm")
+    assert set(pose["times_s"]) >= {"flow", "solver", "total"}
+    assert (tmp_path / "out" / "overlay.png").stat().st_size > 1000
+    head = (tmp_path / "out" / "scene.ply").read_bytes()[:200]
+    assert head.startswith(b"ply") and b"element vertex" in head
+    assert np.allclose(e.R @ e.R.T, np.eye(3), atol=1e-6)
+    # the CLI route, and its one-line errors
+    assert main(["predict", "--input", str(tmp_path / "ex"), "--out", str(tmp_path / "out2"), "--checkpoint", str(run),
+                 "--steps", "1"]) == 0
+    assert main(["predict", "--input", str(tmp_path / "ex"), "--dataset", str(data), "--out", str(tmp_path / "x"),
+                 "--checkpoint", str(run)]) == 2
+
+
+def test_example_folder_bad_inputs(setup, tmp_path):
+    data, _ = setup
+    ex = tmp_path / "ex"
+    _example(data, ex)
+    cam = json.loads((ex / "camera.json").read_text())
+    write_json(ex / "camera.json", {"cam_K": cam["cam_K"]})
+    with pytest.raises(FloseInputError, match="depth_scale"):
+        load_example(ex)
+    write_json(ex / "camera.json", {**cam, "depth_scale": cam["depth_scale"] / 1000})  # depth now in metres
+    with pytest.raises(FloseInputError, match="metres"):
+        load_example(ex)
+    write_json(ex / "camera.json", cam)
+    write_png(ex / "mask.png", np.zeros((240, 320), np.uint8))
+    with pytest.raises(FloseInputError, match="mask is empty"):
+        load_example(ex)
+    (ex / "mask.png").unlink()
+    with pytest.raises(FloseInputError, match="no mask.png"):
+        load_example(ex)
+    write_json(ex / "inputs.json", {"box": [10, 10, 50]})
+    with pytest.raises(FloseInputError, match="box"):
+        load_example(ex)
+
+
+def test_unseen_mesh_is_refused_clearly(setup):
+    data, run = setup
+    est = PoseEstimator(run, steps=1)
+    ds = BopDataset(data)
+    m = ds.model(ds.obj_ids()[0])
+    assert est.covers(m)
+    other = replace(m, vertices=m.vertices * 1.1)
+    assert mesh_fingerprint(other) != mesh_fingerprint(m) and not est.covers(other)
+    with pytest.raises(FloseInputError, match="allow-unseen"):
+        est.prepare_object(other, 100.0)
+
+
+def test_mask_from_box_keeps_the_front_object():
+    depth = np.full((60, 80), 1000.0, np.float32)
+    depth[20:40, 30:50] = 500.0  # object in front of a wall
+    m = mask_from_box(depth, (25, 15, 30, 30), diameter=100.0)
+    assert m[25, 40] and not m[16, 26] and m.sum() == 400
+
+
+def test_request_without_mask_or_depth_points_fails_per_object(setup):
+    data, run = setup
+    ds = BopDataset(data)
+    fr = ds.frame("test", ds.scene_ids("test")[0], 0)
+    o = fr.gts[0].obj_id
+    est = PoseEstimator(run, steps=1)
+    empty = np.zeros(fr.depth.shape, bool)
+    reqs = [PoseRequest(fr.depth, fr.camera, ds.model(o), ds.models_info[o].diameter, rgb=fr.rgb, mask=empty, key="a")]
+    out = est.estimate(reqs)
+    assert not out[0].ok and "empty mask" in out[0].message and out[0].score == 0.0
