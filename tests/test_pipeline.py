@@ -19,7 +19,7 @@ from flose.data.io import write_json, write_png
 from flose.data.synth import SynthConfig, generate_dataset
 from flose.errors import FloseInputError
 from flose.eval.evaluate import evaluate_results
-from flose.pipeline import PoseEstimator, PoseRequest, mask_from_box, mesh_fingerprint
+from flose.pipeline import OracleFlowEstimator, PoseEstimator, PoseRequest, mask_from_box, mesh_fingerprint
 from flose.predict import load_example, predict_dataset, predict_example
 from flose.train import train
 
@@ -35,30 +35,11 @@ def setup(tmp_path_factory):
     return data, run
 
 
-class OracleEstimator(PoseEstimator):
-    """The flow replaced by the GT (T^r) with 30 % of the rows moved to random places (outliers)."""
-
-    gt: dict = {}
-
-    def flow_samples(self, batch, cond, samples, requests):
-        rng = np.random.default_rng(0)
-        out = []
-        for s, r in zip(samples, requests):
-            R, t = self.gt[r.key]
-            T_mm = s.norm.target_to_mm(s.t)
-            x = s.norm.query((T_mm - t) @ R)
-            bad = rng.random(len(x)) < 0.3
-            x[bad] = rng.normal(0, 0.3, size=(int(bad.sum()), 3))
-            out.append(x)
-        return np.stack(out).astype(np.float32)
-
-
 def test_oracle_flow_gives_near_perfect_bop_scores(setup, tmp_path):
     data, run = setup
     ds = BopDataset(data)
-    est = OracleEstimator(run, steps=2)
-    est.gt = {(sc, im, g.obj_id, g.gt_id): (g.R, g.t) for sc in ds.scene_ids("test")
-              for im, gts in ds.scene_gt("test", sc).items() for g in gts}
+    est = OracleFlowEstimator(run, steps=2, gt={(sc, im, g.obj_id, g.gt_id): (g.R, g.t) for sc in ds.scene_ids("test")
+              for im, gts in ds.scene_gt("test", sc).items() for g in gts})
     csv = tmp_path / "oracle_synth-test.csv"
     summary = predict_dataset(est, data, "test", csv, progress=False)
     assert summary["estimates"] > 0 and summary["failed"] == 0
@@ -187,3 +168,21 @@ def test_request_without_mask_or_depth_points_fails_per_object(setup):
     reqs = [PoseRequest(fr.depth, fr.camera, ds.model(o), ds.models_info[o].diameter, rgb=fr.rgb, mask=empty, key="a")]
     out = est.estimate(reqs)
     assert not out[0].ok and "empty mask" in out[0].message and out[0].score == 0.0
+
+
+def test_exported_checkpoint_is_half_size_and_predicts(setup, tmp_path):
+    from flose.train import export_checkpoint
+
+    data, run = setup
+    sizes = export_checkpoint(run, tmp_path / "ck")
+    assert sizes["flow.safetensors"] < 0.6 * (run / "flow.safetensors").stat().st_size
+    ds = BopDataset(data)
+    fr = ds.frame("test", ds.scene_ids("test")[0], 0, masks="mask_visib")
+    g = max(fr.gts, key=lambda g: fr.masks_visib[g.gt_id].sum())
+    req = PoseRequest(fr.depth, fr.camera, ds.model(g.obj_id), ds.models_info[g.obj_id].diameter, rgb=fr.rgb,
+                      mask=fr.masks_visib[g.gt_id], key="x")
+    a = PoseEstimator(run, steps=2).estimate([req])[0]
+    b = PoseEstimator(tmp_path / "ck", steps=2, cache_dir=tmp_path / "cache").estimate([req])[0]
+    assert len(a.T_hat_mm) == len(b.T_hat_mm) > 0
+    # float16 weights: the flow output moves by far less than a diameter
+    assert np.median(np.linalg.norm(a.T_hat_mm - b.T_hat_mm, axis=1)) < 0.05 * req.diameter

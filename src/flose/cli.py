@@ -234,16 +234,34 @@ def predict(
 
 
 @app.command()
+def export(
+    run: Path = typer.Option(..., "--run", help="run directory of `flose train`"),
+    out: Path = typer.Option(..., "--out", help="folder for the inference-only checkpoint"),
+    fp32: bool = typer.Option(False, "--fp32", help="keep float32 weights (default: float16, half the size)"),
+):
+    """Write an inference-only checkpoint (weights, config, PCA basis, object fingerprints) from a run."""
+    from flose.train import export_checkpoint
+
+    sizes = export_checkpoint(run, out, half=not fp32)
+    _console().print(f"exported to {out}: " + ", ".join(f"{k} {v / 1e6:.2f} MB" for k, v in sizes.items()))
+
+
+@app.command()
 def demo(
     out: Path = typer.Option(Path("flose_demo"), "--out", help="working folder"),
     seed: int = typer.Option(0, "--seed"),
     scenes: int = typer.Option(3, "--scenes"),
     images_per_scene: int = typer.Option(5, "--images-per-scene"),
+    checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="default: the packaged model"),
+    steps: int = typer.Option(10, "--steps", help="Euler steps K"),
+    real: Path = typer.Option(Path("../shared/data/real"), "--real", help="folder with the real lmo/ and tyol/ test sets"),
+    threads: Optional[int] = typer.Option(None, "--threads"),
 ):
-    """The embedded default: synthetic dataset -> perturbed-GT results -> BOP evaluation -> AR table."""
+    """The embedded default: poses on a synthetic test split and the real LM-O / TYO-L images, AR and stage times."""
     from flose.demo import run_demo
 
-    run_demo(out, seed=seed, scenes=scenes, images_per_scene=images_per_scene, console=_console())
+    run_demo(out, seed=seed, scenes=scenes, images_per_scene=images_per_scene, console=_console(),
+             checkpoint=checkpoint, steps=steps, real_root=real, threads=threads)
 
 
 def main(argv: list[str] | None = None) -> int:

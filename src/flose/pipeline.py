@@ -179,13 +179,15 @@ class PoseEstimator:
         self._objects: dict[str, _ObjectState] = {}
 
     def _default_cache(self) -> Path:
+        # a training run caches in RUN/features; the packaged checkpoint (and read-only runs) in the user cache
         d = self.run_dir / "features"
-        try:
-            d.mkdir(parents=True, exist_ok=True)
-            if os.access(d, os.W_OK):
-                return d
-        except OSError:
-            pass
+        if self.run_dir.resolve() != DEFAULT_CHECKPOINT.resolve():
+            try:
+                d.mkdir(parents=True, exist_ok=True)
+                if os.access(d, os.W_OK):
+                    return d
+            except OSError:
+                pass
         key = hashlib.sha256(str(self.run_dir.resolve()).encode()).hexdigest()[:12]
         return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "flose" / "features" / key
 
@@ -332,3 +334,26 @@ class StageTimes:
 
     def mean(self) -> dict:
         return {k: v / max(1, self.n) for k, v in self.sums.items()}
+
+
+class OracleFlowEstimator(PoseEstimator):
+    """Diagnostic: the flow replaced by the ground truth ``T^r`` with a fraction of the rows moved to random
+    places (outliers). Measures everything except the flow (lifting, normalisation, solver, inversion, CSV):
+    the upper bound the rest of the pipeline allows. ``gt``: request key -> (R (3,3), t (3,) mm), model->camera.
+    """
+
+    def __init__(self, *args, gt: dict | None = None, outlier_fraction: float = 0.3, **kw):
+        super().__init__(*args, **kw)
+        self.gt = dict(gt or {})
+        self.outlier_fraction = float(outlier_fraction)
+
+    def flow_samples(self, batch, cond, samples, requests):
+        rng = np.random.default_rng(self.seed)
+        out = []
+        for s, r in zip(samples, requests):
+            R, t = self.gt[r.key]
+            x = s.norm.query((s.norm.target_to_mm(s.t) - t) @ R)  # R^T (T - t), normalised query frame
+            bad = rng.random(len(x)) < self.outlier_fraction
+            x[bad] = rng.normal(0, 0.3, size=(int(bad.sum()), 3))
+            out.append(x)
+        return np.stack(out).astype(np.float32)

@@ -583,3 +583,26 @@ def train(cfg: FloseConfig, dataset: str | Path, split: str, run_dir: str | Path
     if rank == 0:
         write_json(run_dir / "train_report.json", report)
     return report
+
+
+def export_checkpoint(run_dir: str | Path, out_dir: str | Path, half: bool = True) -> dict:
+    """Copy what inference needs from a run directory into ``out_dir``: ``config.json``, ``objects.json``,
+    ``pca.safetensors`` and the (EMA) weights, stored as float16 when ``half`` (half the size; the model
+    computes in float32 after loading). Query features are not copied: the estimator rebuilds them from
+    the meshes on first use and caches them. Returns file sizes in bytes."""
+    import shutil
+
+    run_dir, out_dir = Path(run_dir), Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    sizes = {}
+    for name in ("config.json", "objects.json", "pca.safetensors"):
+        if (run_dir / name).is_file():
+            shutil.copyfile(run_dir / name, out_dir / name)
+            sizes[name] = (out_dir / name).stat().st_size
+    for name in PHASES:
+        w = load_safetensors(run_dir / f"{name}.safetensors")
+        if half:
+            w = {k: v.half() if v.is_floating_point() else v for k, v in w.items()}
+        save_safetensors(out_dir / f"{name}.safetensors", w, {"phase": name, "dtype": "float16" if half else "float32"})
+        sizes[f"{name}.safetensors"] = (out_dir / f"{name}.safetensors").stat().st_size
+    return sizes
