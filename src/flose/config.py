@@ -26,7 +26,7 @@ class TrainConfig:
     steps_encoder: int = 600
     steps_flow: int = 1500
     lr_encoder: float = 2e-3
-    lr_flow: float = 5e-4
+    lr_flow: float = 1e-3
     weight_decay: float = 0.01
     warmup_steps: int = 100
     schedule: str = "cosine"  # or "step" (x0.1 at 60 % and 85 %) or "constant"

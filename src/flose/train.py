@@ -529,11 +529,21 @@ def train(cfg: FloseConfig, dataset: str | Path, split: str, run_dir: str | Path
     if dev.type == "cuda":
         torch.cuda.set_device(dev)
     cfg_path = run_dir / "config.json"
-    if cfg_path.is_file() and (resume or phase == "flow"):
+    if cfg_path.is_file() and resume:
         saved = FloseConfig.from_dict(json.loads(cfg_path.read_text()))
         if saved.to_dict() != cfg.to_dict() and rank == 0:
-            print("note: using the run directory's config.json (it differs from the command-line preset)")
+            print("note: resuming with the run directory's config.json (it differs from the command line)")
         cfg = saved
+    elif cfg_path.is_file() and phase == "flow":
+        # phase 2 on a trained encoder: the encoder, data and feature settings are the run's; the flow model
+        # and the optimisation settings are the command line's
+        saved = FloseConfig.from_dict(json.loads(cfg_path.read_text()))
+        merged = replace(saved, flow=cfg.flow, train=cfg.train)
+        if merged.to_dict() != saved.to_dict() and rank == 0:
+            print("note: flow phase with the run's encoder/data settings and the command line's flow/train settings")
+        cfg = merged
+        if rank == 0:
+            write_json(cfg_path, cfg.to_dict())
     elif rank == 0:
         write_json(cfg_path, cfg.to_dict())
     torch.manual_seed(cfg.train.seed)

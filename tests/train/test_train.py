@@ -92,3 +92,19 @@ def test_ddp_two_processes_match_one(data, tmp_path):
 
     init = FloseModel(cfg1).flow.state_dict()
     assert max(float((w1[k] - init[k]).abs().max()) for k in w1) > 1e-4
+
+
+def test_flow_phase_uses_the_runs_encoder_and_the_command_lines_flow(data, tmp_path):
+    import json
+
+    cfg = _cfg()
+    run = tmp_path / "run"
+    train(cfg, data, "train_pbr", run, phase="encoder", progress=False)
+    cfg2 = replace(cfg, flow=replace(cfg.flow, param="edm"), train=replace(cfg.train, lr_flow=1e-4),
+                   encoder=replace(cfg.encoder, grid_size=0.5))  # a different encoder must be ignored
+    train(cfg2, data, "train_pbr", run, phase="flow", progress=False)
+    saved = json.loads((run / "config.json").read_text())
+    assert saved["flow"]["param"] == "edm" and saved["train"]["lr_flow"] == 1e-4
+    assert FloseConfig.from_dict(saved).encoder == cfg.encoder
+    model, c = load_model(run)
+    assert c.flow.param == "edm"
