@@ -20,7 +20,7 @@ from flose.data.synth import SynthConfig, generate_dataset
 from flose.errors import FloseInputError
 from flose.eval.evaluate import evaluate_results
 from flose.pipeline import OracleFlowEstimator, PoseEstimator, PoseRequest, mask_from_box, mesh_fingerprint
-from flose.predict import load_example, predict_dataset, predict_example
+from flose.predict import load_example, predict_dataset, predict_example, write_example
 from flose.train import train
 
 
@@ -85,17 +85,7 @@ def test_predict_csv_is_valid_with_one_time_per_image_and_resumes(setup, tmp_pat
 def _example(data, out):
     ds = BopDataset(data)
     sc = ds.scene_ids("test")[0]
-    im = ds.image_ids("test", sc)[0]
-    fr = ds.frame("test", sc, im, masks="mask_visib")
-    g = max(fr.gts, key=lambda g: fr.masks_visib[g.gt_id].sum())
-    out.mkdir(parents=True, exist_ok=True)
-    shutil.copy(ds.find_image(ds.scene_dir("test", sc), "rgb", im), out / "rgb.png")
-    shutil.copy(ds.find_image(ds.scene_dir("test", sc), "depth", im), out / "depth.png")
-    write_json(out / "camera.json", {"cam_K": fr.camera.K.reshape(9).tolist(), "depth_scale": fr.camera.depth_scale})
-    write_png(out / "mask.png", fr.masks_visib[g.gt_id].astype(np.uint8) * 255)
-    shutil.copy(ds.root / "models" / f"obj_{g.obj_id:06d}.ply", out / "model.ply")
-    write_json(out / "object.json", {"obj_id": g.obj_id})
-    return g
+    return write_example(data, "test", sc, ds.image_ids("test", sc)[0], out)
 
 
 def test_example_folder_outputs(setup, tmp_path):

@@ -253,3 +253,32 @@ def predict_example(est: PoseEstimator, in_dir: str | Path, out_dir: str | Path)
     write_points_ply(out / "scene.ply", np.concatenate([pts, mv]),
                      np.concatenate([col, np.tile(np.array([[255, 0, 0]], np.uint8), (len(mv), 1))]))
     return e
+
+
+def write_example(dataset: str | Path, split: str, scene_id: int, im_id: int, out_dir: str | Path,
+                  gt_id: int | None = None) -> Path:
+    """Lay out one annotated BOP instance as an example folder (rgb.png, depth.png, camera.json, mask.png from
+    mask_visib, model.ply, object.json with the GT pose for reference). ``gt_id`` None: the most visible one."""
+    import shutil
+
+    ds = BopDataset(dataset)
+    fr = ds.frame(split, scene_id, im_id, masks="mask_visib")
+    if not fr.gts:
+        raise FloseInputError(ds.scene_dir(split, scene_id), f"image {im_id} has no GT instances", "pick an annotated image")
+    g = max(fr.gts, key=lambda g: fr.masks_visib[g.gt_id].sum()) if gt_id is None else next(x for x in fr.gts if x.gt_id == gt_id)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    sd = ds.scene_dir(split, scene_id)
+    rgb_p = ds.find_image(sd, "rgb", im_id)
+    if rgb_p is not None and rgb_p.suffix == ".png":
+        shutil.copyfile(rgb_p, out / "rgb.png")
+    elif fr.rgb is not None:
+        write_png(out / "rgb.png", fr.rgb)
+    shutil.copyfile(ds.find_image(sd, "depth", im_id), out / "depth.png")
+    write_json(out / "camera.json", {"cam_K": fr.camera.K.reshape(9).tolist(), "depth_scale": fr.camera.depth_scale})
+    write_png(out / "mask.png", fr.masks_visib[g.gt_id].astype(np.uint8) * 255)
+    shutil.copyfile(ds.models_dir / f"obj_{g.obj_id:06d}.ply", out / "model.ply")
+    write_json(out / "object.json", {"obj_id": g.obj_id, "diameter": ds.models_info[g.obj_id].diameter,
+                                     "gt_for_reference": {"R": g.R.reshape(9).tolist(), "t": g.t.tolist(),
+                                                          "source": f"{Path(dataset).name}/{split}/{scene_id}/{im_id}/{g.gt_id}"}})
+    return out

@@ -145,3 +145,15 @@ def test_mesh_without_faces_rejected(tmp_path):
     p.write_text("ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\nend_header\n0 0 0\n1 0 0\n0 1 0\n")
     with pytest.raises(FloseInputError, match="no faces"):
         load_model(p)
+
+
+def test_atomic_writes_get_normal_permissions(tmp_path):
+    import os
+    import stat
+
+    from flose.data.io import atomic_write_bytes
+
+    atomic_write_bytes(tmp_path / "a.bin", b"x")
+    um = os.umask(0)
+    os.umask(um)
+    assert stat.S_IMODE((tmp_path / "a.bin").stat().st_mode) == 0o666 & ~um

@@ -27,6 +27,10 @@ def read_json(path: str | Path, what: str = "JSON file"):
         raise FloseInputError(path, "not a UTF-8 text file", "is this really a JSON file?") from None
 
 
+_UMASK = os.umask(0)
+os.umask(_UMASK)
+
+
 def atomic_write_bytes(path: str | Path, data: bytes) -> None:
     """Write ``data`` to ``path`` via a temporary file in the same folder and ``os.replace`` (no half-written files)."""
     path = Path(path)
@@ -35,6 +39,7 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> None:
     try:
         with os.fdopen(fd, "wb") as f:
             f.write(data)
+        os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp creates 0600; give the file the permissions open() would
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
