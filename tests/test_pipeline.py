@@ -52,7 +52,10 @@ def test_oracle_flow_gives_near_perfect_bop_scores(setup, tmp_path):
 
 def test_predict_csv_is_valid_with_one_time_per_image_and_resumes(setup, tmp_path, monkeypatch):
     data, run = setup
-    est = PoseEstimator(run, steps=2)
+    ds = BopDataset(data)
+    # the oracle flow: a 4-step tiny model's T_hat is often degenerate (no pose, no row), this test is about the CSV
+    est = OracleFlowEstimator(run, steps=1, gt={(sc, im, g.obj_id, g.gt_id): (g.R, g.t) for sc in ds.scene_ids("test")
+                                                for im, gts in ds.scene_gt("test", sc).items() for g in gts})
     csv = tmp_path / "flose_synth-test.csv"
     s1 = predict_dataset(est, data, "test", csv, progress=False)
     rows = read_results_csv(csv)

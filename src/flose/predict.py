@@ -130,7 +130,9 @@ def predict_dataset(est: PoseEstimator, dataset: str | Path, split: str, out_csv
             rows = []
             for r, e in zip(reqs, ests):
                 stage.add(e)
-                n_fail += 0 if e.ok else 1
+                if not e.ok:  # no pose: no row (BOP counts a missing estimate as a miss)
+                    n_fail += 1
+                    continue
                 rows.append({"obj_id": r.key[2], "score": e.score, "R": e.R.reshape(9).tolist(), "t": e.t.tolist(), "ok": e.ok})
             fh.write(json.dumps({"scene_id": sc, "im_id": im, "time": dt, "rows": rows}) + "\n")
             fh.flush()
