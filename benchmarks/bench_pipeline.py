@@ -11,7 +11,8 @@ and the real LM-O / TYO-L images, with GT visible masks:
 * Euler steps K (AR and seconds per object by stage) on the first ``--k-images`` images;
 * inlier ratio of T_hat vs the GT T^r at tau = 0.5/1/2/3/5/10 % of the diameter;
 * classic baseline: Open3D FPFH + RANSAC + ICP on the same T and Q (``fpfh+icp``);
-* oracle flow: T_hat = GT T^r with 30 % outliers, then RANSAC + ICP (what the rest of the pipeline allows).
+* oracle flow: T_hat = GT T^r with 30 % outliers, then RANSAC + ICP (what the rest of the pipeline allows);
+* ``--hypotheses H`` flow samples per object, the pose with the best ICP fitness kept.
 
 Feature ablations (overlap only / appearance only / geometry-only RPF-style) need models trained with
 ``--no-appearance`` / ``--no-overlap``: pass them with ``--ablation NAME=RUN_DIR`` (repeatable).
@@ -136,6 +137,14 @@ def run_split(name, ds_root, a, est_args, out, report):
                                  "seconds_per_object": {k: float(np.mean([e.times.get(k, 0) for _, e, _ in it]))
                                                         for k in ("encoder", "flow", "solver", "total")}}
         print(name, "K", K, res["euler_steps"][K], flush=True)
+    # several flow samples per object, the best ICP fitness wins
+    if a.hypotheses > 1:
+        e4 = PoseEstimator(a.checkpoint, steps=10, hypotheses=a.hypotheses, **est_args)
+        it = collect(e4, ds)
+        res["hypotheses"] = {a.hypotheses: {**score(ds_root, [(r.key, e.R, e.t, e.score, dt) for r, e, dt in it],
+                                                    out / f"{name}_H{a.hypotheses}.csv"),
+                                            "seconds_per_object": float(np.mean([e.times.get("total", 0) for _, e, _ in it]))}}
+        print(name, "hypotheses", res["hypotheses"], flush=True)
     for abl in a.ablation:
         nm, run = abl.split("=", 1)
         e3 = PoseEstimator(run, steps=10, **est_args)
@@ -184,6 +193,7 @@ def main():
     ap.add_argument("--real", type=Path, default=Path("../shared/data/real"))
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--ablation", action="append", default=[])
+    ap.add_argument("--hypotheses", type=int, default=4, help="also run with this many flow samples per object (1: skip)")
     a = ap.parse_args()
     import torch
 

@@ -151,6 +151,8 @@ def train(
     no_overlap: bool = typer.Option(False, "--no-overlap", help="ablation: appearance features only"),
     seed: Optional[int] = typer.Option(None, "--seed"),
     threads: Optional[int] = typer.Option(None, "--threads", help="torch CPU threads (1 is fastest on a busy machine)"),
+    stop_at_step: Optional[int] = typer.Option(None, "--stop-at-step", help="stop the phase after this optimiser step "
+                                               "(the schedule still spans --steps-*): reproduces a budget-stopped run"),
 ):
     """Train the overlap encoder (phase 1) and the flow model (phase 2); one loop for CPU, GPU and torchrun DDP."""
     from dataclasses import replace
@@ -176,7 +178,8 @@ def train(
     if no_overlap:
         kw["use_overlap"] = False
     cfg = replace(cfg, **kw)
-    rep = run_train(cfg, dataset, split, out, phase=phase, max_minutes=max_minutes, resume=resume, init=init)
+    rep = run_train(cfg, dataset, split, out, phase=phase, max_minutes=max_minutes, resume=resume, init=init,
+                    stop_at_step=stop_at_step)
     c = _console()
     for ph in ("encoder", "flow"):
         r = rep.get(ph)

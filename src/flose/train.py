@@ -535,10 +535,11 @@ def train(cfg: FloseConfig, dataset: str | Path, split: str, run_dir: str | Path
             print("note: resuming with the run directory's config.json (it differs from the command line)")
         cfg = saved
     elif cfg_path.is_file() and phase == "flow":
-        # phase 2 on a trained encoder: the encoder, data and feature settings are the run's; the flow model
-        # and the optimisation settings are the command line's
+        # phase 2 on a trained encoder: the encoder and data settings are the run's; the flow model, the
+        # feature switches (ablations) and the optimisation settings are the command line's
         saved = FloseConfig.from_dict(json.loads(cfg_path.read_text()))
-        merged = replace(saved, flow=cfg.flow, train=cfg.train)
+        merged = replace(saved, flow=cfg.flow, train=cfg.train, use_overlap=cfg.use_overlap,
+                         use_appearance=cfg.use_appearance)
         if merged.to_dict() != saved.to_dict() and rank == 0:
             print("note: flow phase with the run's encoder/data settings and the command line's flow/train settings")
         cfg = merged
