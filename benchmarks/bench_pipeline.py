@@ -84,11 +84,12 @@ def inlier_ratios(items, gt) -> dict:
     return {f"{100 * t:g}%": float(np.mean(v)) if v else None for t, v in hits.items()}
 
 
-def resolve(items, method, params):
+def resolve(est: PoseEstimator, items, method):
     """Re-solve stored (T, T_hat) with another solver; returns rows for :func:`score` and seconds per object."""
     ok = [(r, e, dt) for r, e, dt in items if len(e.T_mm)]
+    models = [est.prepare_object(r.model, r.diameter).index for r, _, _ in ok]  # cached per mesh
     t0 = time.perf_counter()
-    sols = solve_pose_batch([(e.T_mm, e.T_hat_mm, PoseEstimator_index(r)) for r, e, _ in ok], method, params=params,
+    sols = solve_pose_batch([(e.T_mm, e.T_hat_mm, m) for (_, e, _), m in zip(ok, models)], method, params=est.params,
                             diameters=[r.diameter for r, _, _ in ok])
     sec = (time.perf_counter() - t0) / max(1, len(ok))
     rows = []
@@ -98,21 +99,12 @@ def resolve(items, method, params):
     return rows, sec
 
 
-_INDEX = {}
-
-
-def PoseEstimator_index(r):  # noqa: N802 - the estimator's cached model index of this request's mesh
-    return _INDEX[id(r.model)]
-
-
 def run_split(name, ds_root, a, est_args, out, report):
     ds = BopDataset(ds_root)
     gt = gt_lookup(ds)
     res = {}
     est = PoseEstimator(a.checkpoint, steps=10, **est_args)
     items = collect(est, ds)
-    for r, _, _ in items:
-        _INDEX[id(r.model)] = est.prepare_object(r.model, r.diameter).index
     res["n_objects"] = len(items)
     res["flose_default"] = {**score(ds_root, [(r.key, e.R, e.t, e.score, dt) for r, e, dt in items], out / f"{name}_flose.csv"),
                             "seconds_per_object": {k: float(np.mean([e.times.get(k, 0) for _, e, _ in items]))
@@ -120,7 +112,7 @@ def run_split(name, ds_root, a, est_args, out, report):
     res["inlier_ratio_K10"] = inlier_ratios(items, gt)
     res["solvers"] = {}
     for m in SOLVERS + ("fpfh+icp",):
-        rows, sec = resolve(items, m, est.params)
+        rows, sec = resolve(est, items, m)
         res["solvers"][m] = {**score(ds_root, rows, out / f"{name}_{m.replace('+', '_')}.csv"), "solver_seconds_per_object": sec}
         print(name, m, res["solvers"][m], flush=True)
     # oracle flow

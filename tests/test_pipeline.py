@@ -35,11 +35,16 @@ def setup(tmp_path_factory):
     return data, run
 
 
+def _gt(ds):
+    """request key (scene, image, object, gt) -> GT pose, for the oracle flow"""
+    return {(sc, im, g.obj_id, g.gt_id): (g.R, g.t) for sc in ds.scene_ids("test")
+            for im, gts in ds.scene_gt("test", sc).items() for g in gts}
+
+
 def test_oracle_flow_gives_near_perfect_bop_scores(setup, tmp_path):
     data, run = setup
     ds = BopDataset(data)
-    est = OracleFlowEstimator(run, steps=2, gt={(sc, im, g.obj_id, g.gt_id): (g.R, g.t) for sc in ds.scene_ids("test")
-              for im, gts in ds.scene_gt("test", sc).items() for g in gts})
+    est = OracleFlowEstimator(run, steps=2, gt=_gt(ds))
     csv = tmp_path / "oracle_synth-test.csv"
     summary = predict_dataset(est, data, "test", csv, progress=False)
     assert summary["estimates"] > 0 and summary["failed"] == 0
@@ -54,8 +59,7 @@ def test_predict_csv_is_valid_with_one_time_per_image_and_resumes(setup, tmp_pat
     data, run = setup
     ds = BopDataset(data)
     # the oracle flow: a 4-step tiny model's T_hat is often degenerate (no pose, no row), this test is about the CSV
-    est = OracleFlowEstimator(run, steps=1, gt={(sc, im, g.obj_id, g.gt_id): (g.R, g.t) for sc in ds.scene_ids("test")
-                                                for im, gts in ds.scene_gt("test", sc).items() for g in gts})
+    est = OracleFlowEstimator(run, steps=1, gt=_gt(ds))
     csv = tmp_path / "flose_synth-test.csv"
     s1 = predict_dataset(est, data, "test", csv, progress=False)
     rows = read_results_csv(csv)

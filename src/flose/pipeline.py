@@ -177,6 +177,7 @@ class PoseEstimator:
             info = json.loads(p.read_text())
         self.trained_fingerprints = {v: int(k) for k, v in info.get("fingerprints", {}).items()}
         self._objects: dict[str, _ObjectState] = {}
+        self._fp_by_id: dict[int, tuple] = {}
 
     def _default_cache(self) -> Path:
         # a training run caches in RUN/features; the packaged checkpoint (and read-only runs) in the user cache
@@ -192,13 +193,21 @@ class PoseEstimator:
         return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "flose" / "features" / key
 
     # ---- query side (once per object)
+    def _fingerprint(self, model: ObjectModel) -> str:
+        """mesh_fingerprint, hashed once per model object (the hot path sees the same objects every image)."""
+        hit = self._fp_by_id.get(id(model))
+        if hit is None or hit[0] is not model:
+            hit = (model, mesh_fingerprint(model))  # keep the model alive so its id stays unique
+            self._fp_by_id[id(model)] = hit
+        return hit[1]
+
     def covers(self, model: ObjectModel) -> bool:
         """True when the checkpoint was trained on this exact mesh (always True for runs without fingerprints)."""
-        return not self.trained_fingerprints or mesh_fingerprint(model) in self.trained_fingerprints
+        return not self.trained_fingerprints or self._fingerprint(model) in self.trained_fingerprints
 
     def prepare_object(self, model: ObjectModel, diameter: float) -> _ObjectState:
         """Dense query sample, its appearance features (cached on disk) and the ICP index, once per mesh."""
-        fp = mesh_fingerprint(model)
+        fp = self._fingerprint(model)
         if fp in self._objects:
             return self._objects[fp]
         trained = not self.trained_fingerprints or fp in self.trained_fingerprints

@@ -98,6 +98,7 @@ class TargetCloud:
     points (M,3), normals (M,3) (PCA, facing the camera), pixels (M,2) int (u, v),
     edge_dist (M,) float: signed distance (px) to the mask border, > 0 inside the mask and <= 0 for a
     ring of pixels just outside it (kept so that augmentation can dilate the mask as well as erode it).
+    features (M, F) or None; mask (H, W) bool or None.
     """
 
     points: np.ndarray
@@ -105,6 +106,7 @@ class TargetCloud:
     pixels: np.ndarray
     edge_dist: np.ndarray
     features: np.ndarray | None = None
+    mask: np.ndarray | None = None  # (H, W) bool object mask it was lifted from (inference: the appearance crop)
 
     def inside(self, erode_px: float = 0.0) -> np.ndarray:
         return self.edge_dist > erode_px
