@@ -152,6 +152,11 @@ class PoseEstimator:
 
         if threads:
             torch.set_num_threads(int(threads))
+        # the stages' libraries load here, not inside the first image's timed stages (Open3D alone ~1 s)
+        import open3d  # noqa: F401
+        import scipy.ndimage  # noqa: F401
+        import scipy.spatial  # noqa: F401
+
         self.run_dir = Path(checkpoint) if checkpoint is not None else DEFAULT_CHECKPOINT
         if not (self.run_dir / "config.json").is_file():
             if checkpoint is None:
