@@ -24,6 +24,7 @@ def _stage_line(m: dict) -> str:
 
 
 def _run_split(c, est, data: Path, out: Path, name: str, overlays: bool = True) -> dict:
+    from flose.data.bop import BopDataset
     from flose.data.io import write_json
     from flose.eval.evaluate import evaluate_results, print_scores
     from flose.predict import predict_dataset
@@ -34,8 +35,6 @@ def _run_split(c, est, data: Path, out: Path, name: str, overlays: bool = True) 
     scores = evaluate_results(data, "test", csv, progress=False, return_details=True)
     print_scores(scores, c)
     det = scores.pop("details")
-    from flose.data.bop import BopDataset
-
     info = BopDataset(data).models_info
     best: dict = {}  # per estimate: the error against its closest GT instance of the same object
     for d in det:

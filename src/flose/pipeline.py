@@ -247,7 +247,7 @@ class PoseEstimator:
             try:
                 clouds.append(self._lift(r))
             except FloseInputError as e:
-                errors[i] = e.problem if hasattr(e, "problem") else str(e)
+                errors[i] = e.problem
                 clouds.append(None)
         times["lift"] = time.perf_counter() - ta
         ta = time.perf_counter()

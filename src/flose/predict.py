@@ -97,7 +97,7 @@ def predict_dataset(est: PoseEstimator, dataset: str | Path, split: str, out_csv
         est.prepare_object(ds.model(o), ds.models_info[o].diameter)
     t_prep = time.perf_counter() - t_prep
     partial = out_csv.with_name(out_csv.name + ".partial.jsonl")
-    done: dict[tuple[int, int], list] = {}
+    done: set[tuple[int, int]] = set()  # images already in the partial file
     if resume and partial.is_file():
         good = []
         for line in partial.read_text().splitlines():
@@ -105,7 +105,7 @@ def predict_dataset(est: PoseEstimator, dataset: str | Path, split: str, out_csv
                 rec = json.loads(line)
             except json.JSONDecodeError:
                 continue  # a line cut by an interruption: that image is redone
-            done[(rec["scene_id"], rec["im_id"])] = rec["rows"]
+            done.add((rec["scene_id"], rec["im_id"]))
             good.append(line)
         # drop the cut line before appending (atomic rewrite of the complete records)
         atomic_write_bytes(partial, "".join(x + "\n" for x in good).encode())
@@ -136,7 +136,6 @@ def predict_dataset(est: PoseEstimator, dataset: str | Path, split: str, out_csv
                 rows.append({"obj_id": r.key[2], "score": e.score, "R": e.R.reshape(9).tolist(), "t": e.t.tolist(), "ok": e.ok})
             fh.write(json.dumps({"scene_id": sc, "im_id": im, "time": dt, "rows": rows}) + "\n")
             fh.flush()
-            done[(sc, im)] = [dict(r, time=dt) for r in rows]
             if overlays_dir is not None:
                 from flose.geometry.render import Renderer
                 from flose.viz import overlay_poses

@@ -98,13 +98,7 @@ def hilbert_encode(grid: torch.Tensor, depth: int = MAX_DEPTH) -> torch.Tensor:
     while q > 1:
         p = q - 1
         for i in range(3):
-            bit = (x[i] & q) != 0
-            if i == 0:
-                x[0] = torch.where(bit, x[0] ^ p, x[0])
-            else:
-                t = (x[0] ^ x[i]) & p
-                x[0] = torch.where(bit, x[0] ^ p, x[0] ^ t)
-                x[i] = torch.where(bit, x[i], x[i] ^ t)
+            _hilbert_flip(x, i, q, p)
         q >>= 1
     x[1] = x[1] ^ x[0]
     x[2] = x[2] ^ x[1]
@@ -114,6 +108,18 @@ def hilbert_encode(grid: torch.Tensor, depth: int = MAX_DEPTH) -> torch.Tensor:
         t = torch.where((x[2] & q) != 0, t ^ (q - 1), t)
         q >>= 1
     return _interleave(x[0] ^ t, x[1] ^ t, x[2] ^ t)
+
+
+def _hilbert_flip(x: list, i: int, q: int, p: int) -> None:
+    """One invert/exchange step of Skilling's transform on axis ``i`` at bit ``q`` (``p = q - 1``), in place;
+    its own inverse, so encode and decode share it (in opposite axis/bit orders)."""
+    bit = (x[i] & q) != 0
+    if i == 0:
+        x[0] = torch.where(bit, x[0] ^ p, x[0])
+    else:
+        t = (x[0] ^ x[i]) & p
+        x[0] = torch.where(bit, x[0] ^ p, x[0] ^ t)
+        x[i] = torch.where(bit, x[i], x[i] ^ t)
 
 
 def hilbert_decode(code: torch.Tensor, depth: int = MAX_DEPTH) -> torch.Tensor:
@@ -129,13 +135,7 @@ def hilbert_decode(code: torch.Tensor, depth: int = MAX_DEPTH) -> torch.Tensor:
     while q != n:
         p = q - 1
         for i in (2, 1, 0):
-            bit = (x[i] & q) != 0
-            if i == 0:
-                x[0] = torch.where(bit, x[0] ^ p, x[0])
-            else:
-                t = (x[0] ^ x[i]) & p
-                x[0] = torch.where(bit, x[0] ^ p, x[0] ^ t)
-                x[i] = torch.where(bit, x[i], x[i] ^ t)
+            _hilbert_flip(x, i, q, p)
         q <<= 1
     return torch.stack(x, dim=-1)
 
