@@ -204,6 +204,8 @@ def main():
         d = a.real / nm
         if (d / "test").is_dir():
             run_split(nm, d, argparse.Namespace(**{**vars(a), "k_images": None}), {}, a.out, report)
+        else:
+            print(f"skipping real {nm}: {d / 'test'} not found (run from the repo root or pass --real)", flush=True)
     (a.out / "bench_pipeline.json").write_text(json.dumps(report, indent=1))
     plots(report, a.out)
     print(json.dumps(report, indent=1))

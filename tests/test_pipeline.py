@@ -183,3 +183,43 @@ def test_exported_checkpoint_is_half_size_and_predicts(setup, tmp_path):
     assert len(a.T_hat_mm) == len(b.T_hat_mm) > 0
     # float16 weights: the flow output moves by far less than a diameter
     assert np.median(np.linalg.norm(a.T_hat_mm - b.T_hat_mm, axis=1)) < 0.05 * req.diameter
+
+
+class _FlippedHypotheses(OracleFlowEstimator):
+    """All but the last of each object's H flow samples are the ground truth turned 180 deg about the model's
+    x axis: rigidly consistent, so RANSAC finds a confident wrong (flipped) pose from them."""
+
+    def flow_samples(self, batch, cond, samples, requests):
+        x = super().flow_samples(batch, cond, samples, requests)
+        flip = np.diag([1.0, -1.0, -1.0]).astype(np.float32)
+        for j in range(len(x)):
+            if j % self.hypotheses != self.hypotheses - 1:
+                x[j] = x[j] @ flip.T
+        return x
+
+
+def test_hypotheses_share_the_condition_and_depth_selection_rejects_flips(setup):
+    from flose.eval.metrics import mssd
+    from flose.geometry.symmetry import symmetry_transformations
+
+    data, run = setup
+    ds = BopDataset(data)
+    gt = _gt(ds)
+    fr = ds.frame("test", ds.scene_ids("test")[0], 0, masks="mask_visib")
+    reqs = []
+    for g in sorted(fr.gts, key=lambda g: -fr.masks_visib[g.gt_id].sum())[:2]:
+        reqs.append(PoseRequest(fr.depth, fr.camera, ds.model(g.obj_id), ds.models_info[g.obj_id].diameter, rgb=fr.rgb,
+                                mask=fr.masks_visib[g.gt_id], key=(fr.scene_id, fr.im_id, g.obj_id, g.gt_id)))
+    est = _FlippedHypotheses(run, steps=1, gt=gt, outlier_fraction=0.0, hypotheses=4, select="depth")
+    calls = []
+    orig = est.model.condition
+    est.model.condition = lambda b, **kw: calls.append(b["q"].shape[0]) or orig(b, **kw)
+    out = est.estimate(reqs)
+    assert calls == [len(reqs)]  # the encoder and the conditioning ran once per object, not once per hypothesis
+    for r, e in zip(reqs, out):
+        R, t = gt[r.key]
+        Rs, ts = symmetry_transformations(ds.models_info[r.model.obj_id].symmetries)
+        err = mssd(e.R, e.t, R, t, r.model.vertices, Rs, ts) / r.diameter
+        assert e.ok and err < 0.05, (r.key, err)
+    with pytest.raises(FloseInputError, match="selection"):
+        PoseEstimator(run, select="best")

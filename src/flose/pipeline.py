@@ -110,6 +110,7 @@ class _ObjectState:
     index: ModelIndex
     fingerprint: str
     trained: bool
+    scene: object = None  # ray-casting scene of the mesh, built on first use (hypothesis verification)
 
 
 def mask_from_box(depth: np.ndarray, box, diameter: float) -> np.ndarray:
@@ -139,14 +140,16 @@ class PoseEstimator:
     checkpoint: a ``flose train`` run directory, or None for the packaged default
     (:data:`DEFAULT_CHECKPOINT`). steps: Euler steps K. solver: a :func:`flose.registration.solve_pose`
     method (``ransac+icp`` default). params: solver settings (paper defaults, mm). hypotheses: flow samples
-    per object (different noise); the pose with the highest ICP fitness wins (1 = the paper).
+    per object (different noise). select: how the best of several hypotheses is picked: ``"fitness"`` (ICP
+    fitness, the paper's criterion) or ``"depth"`` (:func:`flose.registration.verify.depth_consistency`: the
+    rendered model against the observed depth, ties broken by fitness; beyond the paper).
     cache_dir: where per-object query features are cached (default: ``RUN/features`` when writable, else
     ``~/.cache/flose/features``). threads: torch CPU threads (None: leave torch's setting).
     """
 
     def __init__(self, checkpoint: str | Path | None = None, steps: int = 10, solver: str = "ransac+icp",
                  params: SolverParams | None = None, hypotheses: int = 1, device: str = "cpu", seed: int = 0,
-                 cache_dir: str | Path | None = None, threads: int | None = None, allow_unseen: bool = False):
+                 select: str = "fitness", cache_dir: str | Path | None = None, threads: int | None = None, allow_unseen: bool = False):
         from flose.features.appearance import PCAProjector
         from flose.train import load_model
 
@@ -167,6 +170,10 @@ class PoseEstimator:
         self.model.eval()
         self.steps, self.solver, self.hypotheses, self.seed = int(steps), solver, max(1, int(hypotheses)), int(seed)
         self.params = params or SolverParams()
+        if select not in ("fitness", "depth"):
+            raise FloseInputError(None, f"unknown hypothesis selection {select!r}", "use select='fitness' or 'depth'",
+                                  field="select")
+        self.select = select
         self.allow_unseen = allow_unseen
         self.backend = None
         self.pca = None
@@ -271,10 +278,13 @@ class PoseEstimator:
             from flose.model import collate
 
             H = self.hypotheses
-            batch = collate([s for s in samples for _ in range(H)], self.cfg.feat_dim, self.device)
+            batch = collate(samples, self.cfg.feat_dim, self.device)
             with torch.no_grad():
                 te = time.perf_counter()
-                cond = self.model.condition(batch)
+                cond = self.model.condition(batch)  # once per object, shared by its H flow samples
+                if H > 1:
+                    cond = cond.repeat(H)
+                    batch = {k: v.repeat_interleave(H, 0) if torch.is_tensor(v) else v for k, v in batch.items()}
                 times["encoder"] = time.perf_counter() - te
                 tf = time.perf_counter()
                 t_hat = self.flow_samples(batch, cond, [s for s in samples for _ in range(H)],
@@ -292,7 +302,11 @@ class PoseEstimator:
             times["solver"] = time.perf_counter() - ts
             for j, i in enumerate(valid):
                 cand = sols[j * H:(j + 1) * H]
-                best = max(range(H), key=lambda h: (cand[h].ok, cand[h].fitness, cand[h].inlier_ratio))
+                if H > 1 and self.select == "depth":
+                    checks = [self._depth_check(requests[i], clouds[i], states[i], c) for c in cand]
+                    best = max(range(H), key=lambda h: (cand[h].ok, checks[h], cand[h].fitness))
+                else:
+                    best = max(range(H), key=lambda h: (cand[h].ok, cand[h].fitness, cand[h].inlier_ratio))
                 sol = cand[best]
                 R, t = sol.model_to_camera()
                 results[i] = PoseEstimate(
@@ -310,6 +324,19 @@ class PoseEstimator:
                                           0.0, 0.0, {}, np.zeros((0, 3)), np.zeros((0, 3)), key=r.key)
             results[i].times = {**per, "query_prep": prep / n, "total": total / n}
         return results
+
+    def _depth_check(self, r: PoseRequest, tc, st: _ObjectState, sol) -> float:
+        if not sol.ok:
+            return 0.0
+        if st.scene is None:
+            from flose.geometry.render import ModelScene
+
+            st.scene = ModelScene(r.model)
+        from flose.registration.verify import depth_consistency
+
+        R, t = sol.model_to_camera()
+        return depth_consistency(st.scene, r.camera.K, np.asarray(r.depth, dtype=np.float32), tc.mask, R, t,
+                                 r.diameter).score
 
     def flow_samples(self, batch: dict, cond, samples: list, requests: list) -> np.ndarray:
         """K-step Euler sampling: ``T_hat`` (B, N, 3) float32 in each sample's normalised query frame.

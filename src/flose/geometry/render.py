@@ -81,7 +81,7 @@ def shade_pixels(albedo: np.ndarray, normals: np.ndarray, view: np.ndarray, ligh
     return out
 
 
-class _ModelScene:
+class ModelScene:
     """One object's BVH in its model frame (Open3D works in float32; mm keep ~1e-4 mm precision)."""
 
     def __init__(self, model: ObjectModel):
@@ -119,12 +119,12 @@ class Renderer:
     def __init__(self, models: dict[int, ObjectModel] | list[ObjectModel]):
         if isinstance(models, dict):
             models = list(models.values())
-        self._scenes: dict[int, _ModelScene] = {}
+        self._scenes: dict[int, ModelScene] = {}
         for m in models:
             self.add_model(m)
 
     def add_model(self, model: ObjectModel) -> None:
-        self._scenes[int(model.obj_id)] = _ModelScene(model)
+        self._scenes[int(model.obj_id)] = ModelScene(model)
 
     def has(self, obj_id: int) -> bool:
         return int(obj_id) in self._scenes

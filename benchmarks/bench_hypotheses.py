@@ -1,0 +1,76 @@
+"""Several flow samples per object, and how to pick one: ICP fitness (the paper's criterion) vs depth verification.
+
+    python benchmarks/bench_hypotheses.py [--checkpoint RUN] [--hypotheses 1,4,8] [--steps 2,10] [--out bench_out]
+
+On the demo's synthetic test split (built-in objects, seed 1000; generated into ``OUT/synth`` if absent) and the
+real LM-O / TYO-L images (GT visible masks). For each K in ``--steps`` and H in ``--hypotheses``: BOP AR with
+``select="fitness"`` and ``select="depth"`` (:mod:`flose.registration.verify`), and seconds per object.
+Results: ``OUT/bench_hypotheses.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from flose.data.bop import BopDataset
+from flose.pipeline import PoseEstimator
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_pipeline import collect, gt_lookup, score  # noqa: E402
+
+
+def run(name, ds_root, a, out, report):
+    ds = BopDataset(ds_root)
+    gt = gt_lookup(ds)
+    res = {}
+    for K in [int(k) for k in a.steps.split(",")]:
+        for H in [int(h) for h in a.hypotheses.split(",")]:
+            for sel in (("fitness",) if H == 1 else ("fitness", "depth")):
+                est = PoseEstimator(a.checkpoint, steps=K, hypotheses=H, select=sel, threads=a.threads)
+                t0 = time.perf_counter()
+                items = collect(est, ds)
+                wall = time.perf_counter() - t0
+                key = f"K={K} H={H} {sel}"
+                res[key] = {**score(ds_root, [(r.key, e.R, e.t, e.score, dt) for r, e, dt in items], out / f"{name}_{key.replace(' ', '_')}.csv"),
+                            "seconds_per_object": float(np.mean([e.times.get("total", 0) for _, e, _ in items])),
+                            "wall_seconds": wall, "n_objects": len(items)}
+                print(name, key, res[key], flush=True)
+    report[name] = res
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--checkpoint", default=None)
+    ap.add_argument("--dataset", type=Path, default=None)
+    ap.add_argument("--out", type=Path, default=Path("bench_out"))
+    ap.add_argument("--steps", default="2,10")
+    ap.add_argument("--hypotheses", default="1,4,8")
+    ap.add_argument("--real", type=Path, default=Path("../shared/data/real"))
+    ap.add_argument("--threads", type=int, default=1)
+    a = ap.parse_args()
+    a.out.mkdir(parents=True, exist_ok=True)
+    ds_root = a.dataset
+    if ds_root is None:
+        from flose.data.synth import generate_dataset
+
+        ds_root = a.out / "synth"
+        if not (ds_root / "test").is_dir():
+            generate_dataset(ds_root, scenes=3, images_per_scene=5, seed=1000, splits=("test",), overwrite=True)
+    report = {"checkpoint": a.checkpoint or "packaged default"}
+    run("synthetic", ds_root, a, a.out, report)
+    for nm in ("lmo", "tyol"):
+        if (a.real / nm / "test").is_dir():
+            run(nm, a.real / nm, a, a.out, report)
+        else:
+            print(f"skipping real {nm}: {a.real / nm} not found (run from the repo root or pass --real)", flush=True)
+    (a.out / "bench_hypotheses.json").write_text(json.dumps(report, indent=2))
+
+
+if __name__ == "__main__":
+    main()
