@@ -5,7 +5,7 @@
 On the demo's synthetic test split (built-in objects, seed 1000; generated into ``OUT/synth`` if absent) and the
 real LM-O / TYO-L images (GT visible masks). For each K in ``--steps`` and H in ``--hypotheses``: BOP AR with
 ``select="fitness"`` and ``select="depth"`` (:mod:`flose.registration.verify`), and seconds per object.
-Results: ``OUT/bench_hypotheses.json``.
+Results: ``OUT/bench_hypotheses_SETS.json``.
 """
 
 from __future__ import annotations
@@ -38,7 +38,8 @@ def run(name, ds_root, a, out, report):
                 wall = time.perf_counter() - t0
                 key = f"K={K} H={H} {sel}"
                 res[key] = {**score(ds_root, [(r.key, e.R, e.t, e.score, dt) for r, e, dt in items], out / f"{name}_{key.replace(' ', '_')}.csv"),
-                            "seconds_per_object": float(np.mean([e.times.get("total", 0) for _, e, _ in items])),
+                            "seconds_per_object": {k: float(np.mean([e.times.get(k, 0) for _, e, _ in items]))
+                                                   for k in ("encoder", "flow", "solver", "total")},
                             "wall_seconds": wall, "n_objects": len(items)}
                 print(name, key, res[key], flush=True)
     report[name] = res
@@ -53,23 +54,26 @@ def main():
     ap.add_argument("--hypotheses", default="1,4,8")
     ap.add_argument("--real", type=Path, default=Path("../shared/data/real"))
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--sets", default="synthetic,lmo,tyol", help="which test sets to run")
     a = ap.parse_args()
     a.out.mkdir(parents=True, exist_ok=True)
     ds_root = a.dataset
-    if ds_root is None:
+    if ds_root is None and "synthetic" in a.sets:
         from flose.data.synth import generate_dataset
 
         ds_root = a.out / "synth"
         if not (ds_root / "test").is_dir():
             generate_dataset(ds_root, scenes=3, images_per_scene=5, seed=1000, splits=("test",), overwrite=True)
     report = {"checkpoint": a.checkpoint or "packaged default"}
-    run("synthetic", ds_root, a, a.out, report)
-    for nm in ("lmo", "tyol"):
+    sets = a.sets.split(",")
+    if "synthetic" in sets:
+        run("synthetic", ds_root, a, a.out, report)
+    for nm in [s for s in ("lmo", "tyol") if s in sets]:
         if (a.real / nm / "test").is_dir():
             run(nm, a.real / nm, a, a.out, report)
         else:
             print(f"skipping real {nm}: {a.real / nm} not found (run from the repo root or pass --real)", flush=True)
-    (a.out / "bench_hypotheses.json").write_text(json.dumps(report, indent=2))
+    (a.out / f"bench_hypotheses_{'_'.join(sets)}.json").write_text(json.dumps(report, indent=2))
 
 
 if __name__ == "__main__":

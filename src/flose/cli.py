@@ -203,7 +203,8 @@ def predict(
     targets: str = typer.Option("test_targets_bop19.json", "--targets"),
     steps: int = typer.Option(10, "--steps", help="Euler steps K"),
     solver: str = typer.Option("ransac+icp", "--solver", help="svd | svd+icp | ransac | ransac+icp | fpfh+icp | ..."),
-    hypotheses: int = typer.Option(1, "--hypotheses", help="flow samples per object; the best ICP fitness wins"),
+    hypotheses: int = typer.Option(1, "--hypotheses", help="flow samples per object (1 = the paper); --select picks one"),
+    select: str = typer.Option("fitness", "--select", help="fitness (ICP fitness, the paper's criterion) | depth (rendered model vs observed depth)"),
     resume: bool = typer.Option(True, "--resume/--no-resume", help="skip images already in FILE.csv.partial.jsonl"),
     max_images: Optional[int] = typer.Option(None, "--max-images"),
     overlays: Optional[Path] = typer.Option(None, "--overlays", help="folder for one overlay PNG per image"),
@@ -218,7 +219,7 @@ def predict(
 
     if (dataset is None) == (input_dir is None):
         raise FloseInputError(None, "pass exactly one of --dataset and --input", "--dataset DIR --out FILE.csv, or --input DIR --out OUT_DIR")
-    est = PoseEstimator(checkpoint, steps=steps, solver=solver, hypotheses=hypotheses, device=device, threads=threads,
+    est = PoseEstimator(checkpoint, steps=steps, solver=solver, hypotheses=hypotheses, select=select, device=device, threads=threads,
                         allow_unseen=allow_unseen)
     c = _console()
     if input_dir is not None:

@@ -303,7 +303,9 @@ class PoseEstimator:
             for j, i in enumerate(valid):
                 cand = sols[j * H:(j + 1) * H]
                 if H > 1 and self.select == "depth":
+                    tv = time.perf_counter()
                     checks = [self._depth_check(requests[i], clouds[i], states[i], c) for c in cand]
+                    times["solver"] += time.perf_counter() - tv  # choosing among hypotheses is part of the solver
                     best = max(range(H), key=lambda h: (cand[h].ok, checks[h], cand[h].fitness))
                 else:
                     best = max(range(H), key=lambda h: (cand[h].ok, cand[h].fitness, cand[h].inlier_ratio))
