@@ -4,7 +4,8 @@
 
 On the demo's synthetic test split (built-in objects, seed 1000; generated into ``OUT/synth`` if absent) and the
 real LM-O / TYO-L images (GT visible masks). For each K in ``--steps`` and H in ``--hypotheses``: BOP AR with
-``select="fitness"`` and ``select="depth"`` (:mod:`flose.registration.verify`), and seconds per object.
+``select="fitness"`` and ``select="depth"`` (:mod:`flose.registration.verify`), seconds per object by stage, and
+``best-of-H``: the hypothesis closest to the ground truth (MSSD), the ceiling of any selector on the same samples.
 Results: ``OUT/bench_hypotheses_SETS.json``.
 """
 
@@ -19,10 +20,27 @@ from pathlib import Path
 import numpy as np
 
 from flose.data.bop import BopDataset
+from flose.eval.metrics import mssd
+from flose.geometry.symmetry import symmetry_transformations
 from flose.pipeline import PoseEstimator
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_pipeline import collect, gt_lookup, score  # noqa: E402
+
+
+class BestOfH(PoseEstimator):
+    """Diagnostic selector: keeps the hypothesis with the lowest MSSD to the ground truth (what a perfect
+    verifier would pick from the same samples). ``gt``: request key -> (R, t); ``syms``: obj_id -> (Rs, ts)."""
+
+    def __init__(self, *args, gt=None, syms=None, **kw):
+        super().__init__(*args, **kw)
+        self.gt, self.syms = gt, syms
+
+    def choose_hypothesis(self, r, tc, st, cand):
+        R, t = self.gt[r.key]
+        Rs, ts = self.syms[int(r.model.obj_id)]
+        errs = [mssd(*c.model_to_camera(), R, t, r.model.vertices, Rs, ts) if c.ok else np.inf for c in cand]
+        return int(np.argmin(errs))
 
 
 def run(name, ds_root, a, out, report):
@@ -31,18 +49,49 @@ def run(name, ds_root, a, out, report):
     res = {}
     for K in [int(k) for k in a.steps.split(",")]:
         for H in [int(h) for h in a.hypotheses.split(",")]:
-            for sel in (("fitness",) if H == 1 else ("fitness", "depth")):
-                est = PoseEstimator(a.checkpoint, steps=K, hypotheses=H, select=sel, threads=a.threads)
+            for sel in (("fitness",) if H == 1 else ("fitness", "depth", "best-of-H")):
+                if sel == "best-of-H":
+                    syms = {o: symmetry_transformations(ds.models_info[o].symmetries) for o in ds.models_info}
+                    est = BestOfH(a.checkpoint, steps=K, hypotheses=H, threads=a.threads, gt=gt, syms=syms)
+                else:
+                    est = PoseEstimator(a.checkpoint, steps=K, hypotheses=H, select=sel, threads=a.threads)
                 t0 = time.perf_counter()
-                items = collect(est, ds)
+                items = collect(est, ds, max_images=a.max_images)
                 wall = time.perf_counter() - t0
                 key = f"K={K} H={H} {sel}"
-                res[key] = {**score(ds_root, [(r.key, e.R, e.t, e.score, dt) for r, e, dt in items], out / f"{name}_{key.replace(' ', '_')}.csv"),
+                res[key] = {**score(ds_root, [(r.key, e.R, e.t, e.score, dt) for r, e, dt in items], out / f"{name}_{key.replace(' ', '_')}.csv",
+                                  subset=a.max_images is not None),
                             "seconds_per_object": {k: float(np.mean([e.times.get(k, 0) for _, e, _ in items]))
                                                    for k in ("encoder", "flow", "solver", "total")},
                             "wall_seconds": wall, "n_objects": len(items)}
                 print(name, key, res[key], flush=True)
     report[name] = res
+
+
+def plot(report: dict, path: Path) -> None:
+    """AR vs seconds per object, one line per (set, selection), one point per H."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for name, res in report.items():
+        if not isinstance(res, dict):
+            continue
+        for sel in ("fitness", "depth", "best-of-H"):
+            pts = sorted((int(k.split()[1][2:]), v["seconds_per_object"]["total"], v["bop19_average_recall"])
+                         for k, v in res.items() if k.endswith(sel) or (k.endswith("fitness") and " H=1 " in k))
+            if pts:
+                ax.plot([p[1] for p in pts], [p[2] for p in pts], "o-", label=f"{name} select={sel}")
+                for h, x, y in pts:
+                    ax.annotate(f"H={h}", (x, y), fontsize=7)
+    ax.set_xlabel("seconds per object")
+    ax.set_ylabel("BOP AR")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
 
 
 def main():
@@ -54,6 +103,7 @@ def main():
     ap.add_argument("--hypotheses", default="1,4,8")
     ap.add_argument("--real", type=Path, default=Path("../shared/data/real"))
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--max-images", type=int, default=None, help="first images of each set only (quick runs)")
     ap.add_argument("--sets", default="synthetic,lmo,tyol", help="which test sets to run")
     a = ap.parse_args()
     a.out.mkdir(parents=True, exist_ok=True)
@@ -73,7 +123,9 @@ def main():
             run(nm, a.real / nm, a, a.out, report)
         else:
             print(f"skipping real {nm}: {a.real / nm} not found (run from the repo root or pass --real)", flush=True)
-    (a.out / f"bench_hypotheses_{'_'.join(sets)}.json").write_text(json.dumps(report, indent=2))
+    stem = a.out / f"bench_hypotheses_{'_'.join(sets)}"
+    stem.with_suffix(".json").write_text(json.dumps(report, indent=2))
+    plot(report, stem.with_suffix(".png"))
 
 
 if __name__ == "__main__":

@@ -57,10 +57,12 @@ def collect(est: PoseEstimator, ds: BopDataset, split="test", max_images=None):
     return out
 
 
-def score(ds_root, rows, path, split="test") -> dict:
-    """rows: (key (sc, im, obj, gt), R, t, score, image_seconds) -> BOP scores."""
+def score(ds_root, rows, path, split="test", subset: bool = False) -> dict:
+    """rows: (key (sc, im, obj, gt), R, t, score, image_seconds) -> BOP scores. subset: score only the targets
+    of the images that have rows (a run on the first images of a split), else all targets of the split."""
     write_results_csv(path, [Estimate(k[0], k[1], k[2], float(s), R, t, float(dt)) for k, R, t, s, dt in rows])
-    sc = evaluate_results(ds_root, split, path, progress=False)
+    images = {(k[0], k[1]) for k, *_ in rows} if subset else None
+    sc = evaluate_results(ds_root, split, path, progress=False, images=images)
     return {k: sc[k] for k in ("bop19_average_recall", "bop19_average_recall_vsd", "bop19_average_recall_mssd",
                                "bop19_average_recall_mspd")}
 
@@ -124,7 +126,8 @@ def run_split(name, ds_root, a, est_args, out, report):
     for K in [int(k) for k in a.steps.split(",")]:
         e2 = PoseEstimator(a.checkpoint, steps=K, **est_args)
         it = collect(e2, ds, max_images=a.k_images)
-        res["euler_steps"][K] = {**score(ds_root, [(r.key, e.R, e.t, e.score, dt) for r, e, dt in it], out / f"{name}_K{K}.csv"),
+        res["euler_steps"][K] = {**score(ds_root, [(r.key, e.R, e.t, e.score, dt) for r, e, dt in it], out / f"{name}_K{K}.csv",
+                                       subset=a.k_images is not None),
                                  "n_objects": len(it), "inlier_ratio": inlier_ratios(it, gt),
                                  "seconds_per_object": {k: float(np.mean([e.times.get(k, 0) for _, e, _ in it]))
                                                         for k in ("encoder", "flow", "solver", "total")}}

@@ -302,13 +302,9 @@ class PoseEstimator:
             times["solver"] = time.perf_counter() - ts
             for j, i in enumerate(valid):
                 cand = sols[j * H:(j + 1) * H]
-                if H > 1 and self.select == "depth":
-                    tv = time.perf_counter()
-                    checks = [self._depth_check(requests[i], clouds[i], states[i], c) for c in cand]
-                    times["solver"] += time.perf_counter() - tv  # choosing among hypotheses is part of the solver
-                    best = max(range(H), key=lambda h: (cand[h].ok, checks[h], cand[h].fitness))
-                else:
-                    best = max(range(H), key=lambda h: (cand[h].ok, cand[h].fitness, cand[h].inlier_ratio))
+                tv = time.perf_counter()
+                best = self.choose_hypothesis(requests[i], clouds[i], states[i], cand) if H > 1 else 0
+                times["solver"] += time.perf_counter() - tv  # choosing among hypotheses is part of the solver
                 sol = cand[best]
                 R, t = sol.model_to_camera()
                 results[i] = PoseEstimate(
@@ -326,6 +322,16 @@ class PoseEstimator:
                                           0.0, 0.0, {}, np.zeros((0, 3)), np.zeros((0, 3)), key=r.key)
             results[i].times = {**per, "query_prep": prep / n, "total": total / n}
         return results
+
+    def choose_hypothesis(self, r: PoseRequest, tc, st: _ObjectState, cand: list) -> int:
+        """Index of the pose kept among one object's hypotheses ``cand`` (PoseResult list), per ``self.select``.
+
+        The one place a hypothesis is chosen; a diagnostic subclass may override it (e.g. with the ground truth,
+        to measure the best a selector could do)."""
+        if self.select == "depth":
+            checks = [self._depth_check(r, tc, st, c) for c in cand]
+            return max(range(len(cand)), key=lambda h: (cand[h].ok, checks[h], cand[h].fitness))
+        return max(range(len(cand)), key=lambda h: (cand[h].ok, cand[h].fitness, cand[h].inlier_ratio))
 
     def _depth_check(self, r: PoseRequest, tc, st: _ObjectState, sol) -> float:
         if not sol.ok:

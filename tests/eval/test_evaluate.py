@@ -80,3 +80,18 @@ def test_bad_ids_and_selection(tmp_path):
     # no estimates at all: recall 0, nothing crashes
     s3 = evaluate_results(root, "test", [], progress=False, vsd=False)
     assert s3["bop19_average_recall"] == 0.0 and s3["num_targets"] == 80
+
+
+def test_images_subset_scores_only_those_targets():
+    root = shared_path("testvectors", "bop_metrics_dataset")
+    ests = read_results_csv(root / "results" / "vectors_bop-test.csv")
+    ims = sorted({(e.scene_id, e.im_id) for e in ests})
+    half = set(ims[: len(ims) // 2])
+    keep = [e for e in ests if (e.scene_id, e.im_id) in half]
+    full = evaluate_results(root, "test", keep, progress=False, vsd=False)
+    sub = evaluate_results(root, "test", keep, progress=False, vsd=False, images=half)
+    n_sub = sum(1 for t in BopDataset(root).targets("test") if (t.scene_id, t.im_id) in half)
+    assert sub["num_targets"] == n_sub < full["num_targets"] == 80
+    # the same estimates over fewer targets: the missing images no longer count as misses
+    assert sub["bop19_average_recall_mssd"] == pytest.approx(full["bop19_average_recall_mssd"] * 80 / n_sub, rel=1e-9)
+    assert sub["bop19_average_recall_mssd"] > full["bop19_average_recall_mssd"]

@@ -76,6 +76,7 @@ def evaluate_results(
     n_top: int = -1,
     visib_gt_min: float = -1.0,
     vsd: bool = True,
+    images: set | None = None,
 ) -> dict:
     """Score estimates (a results CSV path or a list of :class:`Estimate`) on ``dataset/split``.
 
@@ -83,11 +84,15 @@ def evaluate_results(
     ``num_images``, ``unknown_estimates`` (rows whose image/object is not a target: ignored, as
     BOP does) and, with ``return_details``, ``details``: per evaluated estimate and GT of the same
     object, the raw errors ``{scene_id, im_id, obj_id, est_id, gt_id, score, mssd, mspd, vsd}``.
+    ``images``: a set of ``(scene_id, im_id)`` to score on (targets of other images are dropped, so a run on
+    part of a split is not counted as missing the rest; not the BOP protocol, for benchmarks on subsets).
     """
     root = Path(dataset)
     ds = BopDataset(root, models_dir="models_eval" if (root / "models_eval" / "models_info.json").is_file() else None)
     ests = read_results_csv(results) if not isinstance(results, list) else results
     targets = ds.targets(split, targets_filename)
+    if images is not None:
+        targets = [t for t in targets if (t.scene_id, t.im_id) in images]
     if not targets:
         raise FloseInputError(root / targets_filename, "no targets", "list the instances to evaluate")
     info = ds.models_info
