@@ -22,6 +22,9 @@ Why (``benchmarks/bench_registration.py``, 2 CPU cores under a load average of ~
   accurate on asymmetric shapes but slides along the symmetry of shape-symmetric objects (84 % vs 100 % success
   over the 7 built-in objects), so the default is point-to-point (``SolverParams(icp_mode="point_to_plane")``
   opts in).
+* Several hypotheses per object (``PoseEstimator(hypotheses=H, select=...)``): one is kept by ICP fitness (the
+  paper's criterion) or by :func:`flose.registration.verify.depth_consistency` (the model rendered at each pose
+  against the observed depth; ``benchmarks/bench_hypotheses.py``).
 * Whole solver stage (RANSAC + refit + ICP + evaluation): 19-31 ms wall median (19-22 ms CPU) per object, vs
   0.84-1.1 s with Open3D's RANSAC (1000 iterations) + ICP, and 19-938 ms with Open3D's early stop.
 """
@@ -32,15 +35,18 @@ from flose.registration.o3d_ref import fpfh_ransac_icp, o3d_icp, o3d_ransac
 from flose.registration.solve import (DEFAULT_METHOD, available_methods, register_initialiser, register_refiner,
                                       solve_pose, solve_pose_batch)
 from flose.registration.types import ModelIndex, PoseResult, SolverParams
+from flose.registration.verify import DepthCheck, depth_consistency
 
 __all__ = [
     "DEFAULT_METHOD",
+    "DepthCheck",
     "IcpOutput",
     "ModelIndex",
     "PoseResult",
     "RansacOutput",
     "SolverParams",
     "available_methods",
+    "depth_consistency",
     "evaluate",
     "fpfh_ransac_icp",
     "icp",
