@@ -258,6 +258,8 @@ def demo(
     images_per_scene: int = typer.Option(5, "--images-per-scene"),
     checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="default: the packaged model"),
     steps: int = typer.Option(10, "--steps", help="Euler steps K"),
+    hypotheses: int = typer.Option(1, "--hypotheses", help="flow samples per object (1 = the paper)"),
+    select: str = typer.Option("fitness", "--select", help="fitness | depth: how one of the hypotheses is kept"),
     real: Path = typer.Option(Path("../shared/data/real"), "--real", help="folder with the real lmo/ and tyol/ test sets"),
     threads: Optional[int] = typer.Option(None, "--threads"),
 ):
@@ -265,7 +267,7 @@ def demo(
     from flose.demo import run_demo
 
     run_demo(out, seed=seed, scenes=scenes, images_per_scene=images_per_scene, console=_console(),
-             checkpoint=checkpoint, steps=steps, real_root=real, threads=threads)
+             checkpoint=checkpoint, steps=steps, real_root=real, threads=threads, hypotheses=hypotheses, select=select)
 
 
 def main(argv: list[str] | None = None) -> int:
