@@ -178,8 +178,10 @@ def train(
     if no_overlap:
         kw["use_overlap"] = False
     cfg = replace(cfg, **kw)
+    # on --resume the run's saved config wins, except explicit schedule lengths (continue a finished run longer)
+    resume_steps = {k: v for k, v in (("steps_encoder", steps_encoder), ("steps_flow", steps_flow)) if v is not None}
     rep = run_train(cfg, dataset, split, out, phase=phase, max_minutes=max_minutes, resume=resume, init=init,
-                    stop_at_step=stop_at_step)
+                    stop_at_step=stop_at_step, resume_steps=resume_steps if resume else None)
     c = _console()
     for ph in ("encoder", "flow"):
         r = rep.get(ph)

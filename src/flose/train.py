@@ -517,8 +517,13 @@ def load_model(run_dir: str | Path, device="cpu") -> tuple[FloseModel, FloseConf
 def train(cfg: FloseConfig, dataset: str | Path, split: str, run_dir: str | Path, phase: str | None = None,
           max_minutes: float | None = None, resume: bool = False, init: str | Path | None = None,
           progress: bool = True, device: str | None = None, max_images: int | None = None,
-          stop_at_step: int | None = None) -> dict:
-    """Train both phases (or one) into ``run_dir``. ``max_minutes`` is split 30 % / 70 % over the phases."""
+          stop_at_step: int | None = None, resume_steps: dict | None = None) -> dict:
+    """Train both phases (or one) into ``run_dir``. ``max_minutes`` is split 30 % / 70 % over the phases.
+
+    resume_steps: with ``resume``, new schedule lengths for the saved run, e.g. ``{"steps_flow": 3100}``
+    (``flose train --resume --steps-flow N``): the run continues from its checkpoint on a cosine schedule that
+    now spans N steps (longer: training goes on; shorter than done: the phase is complete). Everything else
+    comes from the run's ``config.json``."""
     run_dir = Path(run_dir)
     world, rank, local = _dist_env()
     if device is None:
@@ -531,6 +536,16 @@ def train(cfg: FloseConfig, dataset: str | Path, split: str, run_dir: str | Path
     cfg_path = run_dir / "config.json"
     if cfg_path.is_file() and resume:
         saved = FloseConfig.from_dict(json.loads(cfg_path.read_text()))
+        if resume_steps:
+            bad = set(resume_steps) - {"steps_encoder", "steps_flow"}
+            if bad:
+                raise ValueError(f"resume_steps takes steps_encoder / steps_flow, got {sorted(bad)}")
+            new = replace(saved, train=replace(saved.train, **resume_steps))
+            if new.train != saved.train and rank == 0:
+                print(f"note: resuming with new schedule lengths {resume_steps} (were "
+                      f"{ {k: getattr(saved.train, k) for k in resume_steps} })")
+                write_json(cfg_path, new.to_dict())
+            saved = new
         if saved.to_dict() != cfg.to_dict() and rank == 0:
             print("note: resuming with the run directory's config.json (it differs from the command line)")
         cfg = saved

@@ -61,6 +61,25 @@ def test_resume_gives_the_same_weights(data, tmp_path):
         _same(wa, half, tol=1e-6)  # the interrupted state really was different
 
 
+def test_resume_with_longer_schedule_continues_a_finished_run(data, tmp_path):
+    import json
+
+    cfg = _cfg(steps_encoder=2, steps_flow=2)
+    run = tmp_path / "run"
+    train(cfg, data, "train_pbr", run, progress=False)
+    done = load_safetensors(run / "flow.safetensors")
+    # without new lengths a finished run stays finished
+    rep = train(cfg, data, "train_pbr", run, progress=False, resume=True)
+    assert rep["flow"] == {"phase": "flow", "skipped": "already complete"}
+    rep = train(cfg, data, "train_pbr", run, phase="flow", progress=False, resume=True, resume_steps={"steps_flow": 4})
+    assert rep["flow"]["steps"] == 4 and rep["flow"]["total_steps"] == 4
+    assert json.loads((run / "config.json").read_text())["train"]["steps_flow"] == 4
+    with pytest.raises(AssertionError):
+        _same(done, load_safetensors(run / "flow.safetensors"), tol=1e-7)  # training went on
+    with pytest.raises(ValueError, match="steps_flow"):
+        train(cfg, data, "train_pbr", run, phase="flow", progress=False, resume=True, resume_steps={"lr_flow": 1.0})
+
+
 def _free_port():
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
