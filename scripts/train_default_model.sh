@@ -1,8 +1,12 @@
 #!/usr/bin/env bash
 # Reproduces the packaged checkpoint (src/flose/assets/default_model) on a 2-core CPU.
 # Run from the repo root with ../shared beside it (only the meshes of the real test sets are used).
-# The packaged run: encoder 600 steps (12.2 min), flow stopped by an 80-minute budget at step 1835 of a
-# 2000-step cosine schedule (78.5 min, 2.55 s per step, one thread); --stop-at-step replays that stop.
+# The packaged run: encoder 600 steps (12.2 min); flow in three legs, as it happened (--stop-at-step replays
+# each stop; every --resume continues from RUN/train_state on the new schedule length):
+#   1. stopped by an 80-minute budget at step 1835 of a 2000-step cosine schedule (78.5 min);
+#   2. continued on a 4200-step schedule (learning rate back up to 0.6 x its peak), stopped at step 2426;
+#   3. continued on a 3100-step schedule (the rate drops to its tail) to the end: 3100 steps, 137.7 min in all
+#      (2.5-2.7 s per step, one thread, another job on the second core).
 set -euo pipefail
 PY=${PY:-.venv/bin/python}
 FLOSE=${FLOSE:-.venv/bin/flose}
@@ -12,4 +16,6 @@ $PY scripts/make_models.py --out $D/models9
 $FLOSE synth --out $D/synth9 --models $D/models9 --scenes 24 --images-per-scene 10 --seed 0 --splits train_pbr
 OMP_NUM_THREADS=1 $FLOSE train --dataset $D/synth9 --out $R --preset cpu --phase encoder --threads 1
 OMP_NUM_THREADS=1 $FLOSE train --dataset $D/synth9 --out $R --preset cpu --phase flow --steps-flow 2000 --stop-at-step 1835 --threads 1
+OMP_NUM_THREADS=1 $FLOSE train --dataset $D/synth9 --out $R --preset cpu --phase flow --resume --steps-flow 4200 --stop-at-step 2426 --threads 1
+OMP_NUM_THREADS=1 $FLOSE train --dataset $D/synth9 --out $R --preset cpu --phase flow --resume --steps-flow 3100 --threads 1
 $FLOSE export --run $R --out src/flose/assets/default_model
