@@ -75,9 +75,9 @@ def run_demo(out: Path, seed: int = 0, scenes: int = 3, images_per_scene: int = 
     c.rule("2. Flose on the synthetic test split (GT visible masks)")
     report = {"synthetic": _run_split(c, est, data, out, "synth")}
     real_root = Path(real_root) if real_root is not None else None
-    for name, label in REAL_SETS.items():
+    for k, (name, label) in enumerate(REAL_SETS.items()):
         d = real_root / name if real_root is not None else None
-        c.rule(f"3. {label}")
+        c.rule(f"{3 + k}. {label}")
         if d is None or not (d / "test").is_dir():
             c.print(f"[yellow]skipped: {d} not found (the real test images come with ../shared/; see the README)[/yellow]")
             continue
