@@ -6,7 +6,8 @@ On the demo's synthetic test split (built-in objects, seed 1000; generated into 
 real LM-O / TYO-L images (GT visible masks). For each K in ``--steps`` and H in ``--hypotheses``: BOP AR with
 ``select="fitness"`` and ``select="depth"`` (:mod:`flose.registration.verify`), seconds per object by stage, and
 ``best-of-H``: the hypothesis closest to the ground truth (MSSD), the ceiling of any selector on the same samples.
-Results: ``OUT/bench_hypotheses_SETS.json``.
+``--seed-sweep N``: on the real images (one object each), the largest K, H again with seeds 0..N-1 (MSSD /
+diameter per seed). Results: ``OUT/bench_hypotheses_SETS.json`` and ``.png``.
 """
 
 from __future__ import annotations
@@ -68,6 +69,25 @@ def run(name, ds_root, a, out, report):
     report[name] = res
 
 
+def seed_sweep(name, ds_root, a, report):
+    """Real images are single objects: repeat K, H = the largest with seeds 0..n-1 and report MSSD / diameter."""
+    ds = BopDataset(ds_root)
+    gt = gt_lookup(ds)
+    K, H = int(a.steps.split(",")[-1]), int(a.hypotheses.split(",")[-1])
+    out = {}
+    for sel in ("fitness", "depth"):
+        errs = []
+        for seed in range(a.seed_sweep):
+            est = PoseEstimator(a.checkpoint, steps=K, hypotheses=H, select=sel, seed=seed, threads=a.threads)
+            for r, e, _ in collect(est, ds):
+                R, t = gt[r.key]
+                Rs, ts = symmetry_transformations(ds.models_info[int(r.model.obj_id)].symmetries)
+                errs.append(float(mssd(e.R, e.t, R, t, r.model.vertices, Rs, ts) / r.diameter))
+        out[f"K={K} H={H} {sel}"] = {"mssd_over_diameter_per_seed": errs}
+        print(name, "seeds", sel, [round(x, 3) for x in errs], flush=True)
+    report.setdefault(name + "_seeds", {}).update(out)
+
+
 def plot(report: dict, path: Path) -> None:
     """AR vs seconds per object, one line per (set, selection), one point per H."""
     import matplotlib
@@ -77,7 +97,7 @@ def plot(report: dict, path: Path) -> None:
 
     fig, ax = plt.subplots(figsize=(6, 4))
     for name, res in report.items():
-        if not isinstance(res, dict):
+        if not isinstance(res, dict) or name.endswith("_seeds"):
             continue
         for sel in ("fitness", "depth", "best-of-H"):
             pts = sorted((int(k.split()[1][2:]), v["seconds_per_object"]["total"], v["bop19_average_recall"])
@@ -103,6 +123,7 @@ def main():
     ap.add_argument("--hypotheses", default="1,4,8")
     ap.add_argument("--real", type=Path, default=Path("../shared/data/real"))
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--seed-sweep", type=int, default=0, help="real sets: repeat the largest K, H with this many seeds")
     ap.add_argument("--max-images", type=int, default=None, help="first images of each set only (quick runs)")
     ap.add_argument("--sets", default="synthetic,lmo,tyol", help="which test sets to run")
     a = ap.parse_args()
@@ -121,6 +142,8 @@ def main():
     for nm in [s for s in ("lmo", "tyol") if s in sets]:
         if (a.real / nm / "test").is_dir():
             run(nm, a.real / nm, a, a.out, report)
+            if a.seed_sweep:
+                seed_sweep(nm, a.real / nm, a, report)
         else:
             print(f"skipping real {nm}: {a.real / nm} not found (run from the repo root or pass --real)", flush=True)
     stem = a.out / f"bench_hypotheses_{'_'.join(sets)}"
