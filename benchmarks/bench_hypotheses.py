@@ -50,7 +50,7 @@ def run(name, ds_root, a, out, report):
     res = {}
     for K in [int(k) for k in a.steps.split(",")]:
         for H in [int(h) for h in a.hypotheses.split(",")]:
-            for sel in (("fitness",) if H == 1 else ("fitness", "depth", "best-of-H")):
+            for sel in (("fitness",) if H == 1 else a.selects.split(",")):
                 if sel == "best-of-H":
                     syms = {o: symmetry_transformations(ds.models_info[o].symmetries) for o in ds.models_info}
                     est = BestOfH(a.checkpoint, steps=K, hypotheses=H, threads=a.threads, gt=gt, syms=syms)
@@ -123,6 +123,7 @@ def main():
     ap.add_argument("--hypotheses", default="1,4,8")
     ap.add_argument("--real", type=Path, default=Path("../shared/data/real"))
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--selects", default="fitness,depth,best-of-H", help="selections to run for H > 1")
     ap.add_argument("--seed-sweep", type=int, default=0, help="real sets: repeat the largest K, H with this many seeds")
     ap.add_argument("--max-images", type=int, default=None, help="first images of each set only (quick runs)")
     ap.add_argument("--sets", default="synthetic,lmo,tyol", help="which test sets to run")
