@@ -329,22 +329,17 @@ class PoseEstimator:
         The one place a hypothesis is chosen; a diagnostic subclass may override it (e.g. with the ground truth,
         to measure the best a selector could do)."""
         if self.select == "depth":
-            checks = [self._depth_check(r, tc, st, c) for c in cand]
+            from flose.registration.verify import DepthObservation, depth_consistency
+
+            if st.scene is None:
+                from flose.geometry.render import ModelScene
+
+                st.scene = ModelScene(r.model)
+            obs = DepthObservation.of(r.depth, tc.mask, r.camera.K)
+            checks = [depth_consistency(st.scene, obs, *c.model_to_camera(), r.diameter).score if c.ok else 0.0
+                      for c in cand]
             return max(range(len(cand)), key=lambda h: (cand[h].ok, checks[h], cand[h].fitness))
         return max(range(len(cand)), key=lambda h: (cand[h].ok, cand[h].fitness, cand[h].inlier_ratio))
-
-    def _depth_check(self, r: PoseRequest, tc, st: _ObjectState, sol) -> float:
-        if not sol.ok:
-            return 0.0
-        if st.scene is None:
-            from flose.geometry.render import ModelScene
-
-            st.scene = ModelScene(r.model)
-        from flose.registration.verify import depth_consistency
-
-        R, t = sol.model_to_camera()
-        return depth_consistency(st.scene, r.camera.K, np.asarray(r.depth, dtype=np.float32), tc.mask, R, t,
-                                 r.diameter).score
 
     def flow_samples(self, batch: dict, cond, samples: list, requests: list) -> np.ndarray:
         """K-step Euler sampling: ``T_hat`` (B, N, 3) float32 in each sample's normalised query frame.

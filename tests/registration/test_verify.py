@@ -6,7 +6,7 @@ import pytest
 from flose.data.objects import builtin_objects
 from flose.geometry.render import ModelScene, Renderer
 from flose.geometry.rigid import axis_angle_to_R
-from flose.registration.verify import depth_consistency
+from flose.registration.verify import DepthObservation, depth_consistency
 
 K = np.array([[572.0, 0, 320.0], [0, 572.0, 240.0], [0, 0, 1]])
 
@@ -21,33 +21,35 @@ def scene():
     depth[depth == 0] = 900.0  # a wall behind the object
     mask = d > 0
     diam = float(np.linalg.norm(model.vertices.max(0) - model.vertices.min(0)))
-    return ModelScene(model), depth.astype(np.float32), mask, R, t, diam
+    return ModelScene(model), DepthObservation.of(depth, mask, K), R, t, diam
 
 
 def test_true_pose_scores_high(scene):
-    sc, depth, mask, R, t, diam = scene
-    c = depth_consistency(sc, K, depth, mask, R, t, diam)
+    sc, obs, R, t, diam = scene
+    c = depth_consistency(sc, obs, R, t, diam)
     assert c.explained > 0.97 and c.violation < 0.02 and c.score > 0.95
     assert 0 < c.rays <= 4096
 
 
 def test_wrong_poses_score_lower(scene):
-    sc, depth, mask, R, t, diam = scene
-    good = depth_consistency(sc, K, depth, mask, R, t, diam).score
+    sc, obs, R, t, diam = scene
+    good = depth_consistency(sc, obs, R, t, diam).score
     flipped = axis_angle_to_R([0.0, 1.0, 0.0], np.pi)  # 180 deg about the model's y axis
-    assert depth_consistency(sc, K, depth, mask, R @ flipped, t, diam).score < good - 0.2
+    assert depth_consistency(sc, obs, R @ flipped, t, diam).score < good - 0.2
     # in front of the observed surface: the model occupies seen-through space -> violation
-    near = depth_consistency(sc, K, depth, mask, R, t - np.array([0, 0, 0.3 * diam]), diam)
+    near = depth_consistency(sc, obs, R, t - np.array([0, 0, 0.3 * diam]), diam)
     assert near.violation > 0.5 and near.score < 0.5
     # behind the observed surface (occluded): no violation, but it explains nothing of the mask
-    far = depth_consistency(sc, K, depth, mask, R, t + np.array([0, 0, 0.5 * diam]), diam)
+    far = depth_consistency(sc, obs, R, t + np.array([0, 0, 0.5 * diam]), diam)
     assert far.violation < 0.05 and far.explained < 0.05
     # outside the image: nothing to compare, score 0
-    assert depth_consistency(sc, K, depth, mask, R, t + np.array([5000.0, 0, 0]), diam).score == 0.0
+    assert depth_consistency(sc, obs, R, t + np.array([5000.0, 0, 0]), diam).score == 0.0
 
 
 def test_missing_depth_and_empty_mask(scene):
-    sc, depth, mask, R, t, diam = scene
-    assert depth_consistency(sc, K, np.zeros_like(depth), mask, R, t, diam).score == 0.0
-    assert depth_consistency(sc, K, depth, np.zeros_like(mask), R, t, diam).score == 0.0
-    assert depth_consistency(sc, K, depth, mask, np.full((3, 3), np.nan), t, diam).score == 0.0
+    sc, obs, R, t, diam = scene
+    assert depth_consistency(sc, DepthObservation.of(np.zeros_like(obs.depth), obs.mask, K), R, t, diam).score == 0.0
+    assert depth_consistency(sc, DepthObservation.of(obs.depth, np.zeros_like(obs.mask), K), R, t, diam).score == 0.0
+    assert depth_consistency(sc, obs, np.full((3, 3), np.nan), t, diam).score == 0.0
+    with pytest.raises(ValueError, match="shape"):
+        DepthObservation.of(obs.depth, obs.mask[:10], K)

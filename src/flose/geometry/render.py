@@ -88,6 +88,7 @@ class ModelScene:
         import open3d as o3d
 
         self.model = model
+        self.bounds = np.stack([model.vertices.min(0), model.vertices.max(0)])  # (2, 3) mm, min and max corner
         self.scene = o3d.t.geometry.RaycastingScene()
         self.scene.add_triangles(
             o3d.core.Tensor(model.vertices.astype(np.float32)),

@@ -35,11 +35,12 @@ from flose.registration.o3d_ref import fpfh_ransac_icp, o3d_icp, o3d_ransac
 from flose.registration.solve import (DEFAULT_METHOD, available_methods, register_initialiser, register_refiner,
                                       solve_pose, solve_pose_batch)
 from flose.registration.types import ModelIndex, PoseResult, SolverParams
-from flose.registration.verify import DepthCheck, depth_consistency
+from flose.registration.verify import DepthCheck, DepthObservation, depth_consistency
 
 __all__ = [
     "DEFAULT_METHOD",
     "DepthCheck",
+    "DepthObservation",
     "IcpOutput",
     "ModelIndex",
     "PoseResult",

@@ -38,15 +38,38 @@ class DepthCheck:
     rays: int
 
 
-def _box_union(mask: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarray, bbox_model: np.ndarray,
-               shape: tuple[int, int]) -> tuple[int, int, int, int] | None:
-    H, W = shape
-    v, u = np.nonzero(mask)
-    x0, x1, y0, y1 = u.min(), u.max() + 1, v.min(), v.max() + 1
-    corners = np.array([[a, b, c] for a in bbox_model[:, 0] for b in bbox_model[:, 1] for c in bbox_model[:, 2]])
+@dataclass(frozen=True)
+class DepthObservation:
+    """What the hypotheses of one object are checked against; build it once per object with :meth:`of`.
+
+    depth (H, W) float32 mm (0 = missing); mask (H, W) bool; K (3, 3) px; box: the mask's bounding box
+    ``(x0, y0, x1, y1)`` (exclusive ends), None for an empty mask.
+    """
+
+    depth: np.ndarray
+    mask: np.ndarray
+    K: np.ndarray
+    box: tuple[int, int, int, int] | None
+
+    @staticmethod
+    def of(depth: np.ndarray, mask: np.ndarray, K: np.ndarray) -> "DepthObservation":
+        depth = np.asarray(depth, dtype=np.float32)
+        mask = np.asarray(mask, dtype=bool)
+        if mask.shape != depth.shape:
+            raise ValueError(f"mask {mask.shape} and depth {depth.shape} differ in shape")
+        v, u = np.nonzero(mask)
+        box = (int(u.min()), int(v.min()), int(u.max()) + 1, int(v.max()) + 1) if len(u) else None
+        return DepthObservation(depth, mask, np.asarray(K, dtype=np.float64), box)
+
+
+def _window(obs: DepthObservation, R: np.ndarray, t: np.ndarray, bounds: np.ndarray) -> tuple[int, int, int, int] | None:
+    """Union of the mask box and the projected model box at (R, t), clipped to the image."""
+    H, W = obs.depth.shape
+    x0, y0, x1, y1 = obs.box
+    corners = np.array([[a, b, c] for a in bounds[:, 0] for b in bounds[:, 1] for c in bounds[:, 2]])
     pc = corners @ R.T + t
     if np.all(pc[:, 2] > 1e-6):
-        px = pc @ K.T
+        px = pc @ obs.K.T
         uu, vv = px[:, 0] / px[:, 2], px[:, 1] / px[:, 2]
         x0, x1 = min(x0, int(np.floor(uu.min()))), max(x1, int(np.ceil(uu.max())) + 1)
         y0, y1 = min(y0, int(np.floor(vv.min()))), max(y1, int(np.ceil(vv.max())) + 1)
@@ -56,41 +79,38 @@ def _box_union(mask: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarray, bb
     return x0, y0, x1, y1
 
 
-def depth_consistency(scene, K: np.ndarray, depth: np.ndarray, mask: np.ndarray, R: np.ndarray, t: np.ndarray,
-                      diameter: float, tau_frac: float = 0.05, max_rays: int = 4096) -> DepthCheck:
+def depth_consistency(scene, obs: DepthObservation, R: np.ndarray, t: np.ndarray, diameter: float,
+                      tau_frac: float = 0.05, max_rays: int = 4096) -> DepthCheck:
     """Score one hypothesis against the observed depth (see the module docstring).
 
     scene: a ray-casting scene of the model in its frame (:class:`flose.geometry.render.ModelScene`, mm).
-    K (3, 3) px; depth (H, W) mm, 0 = missing; mask (H, W) bool; R (3, 3), t (3,) mm model -> camera.
+    obs: the object's observation (:meth:`DepthObservation.of`); R (3, 3), t (3,) mm model -> camera.
     """
-    mask = np.asarray(mask, dtype=bool)
     R = np.asarray(R, dtype=np.float64)
     t = np.asarray(t, dtype=np.float64).reshape(3)
-    if not mask.any() or not np.all(np.isfinite(R)) or not np.all(np.isfinite(t)):
+    if obs.box is None or not np.all(np.isfinite(R)) or not np.all(np.isfinite(t)):
         return DepthCheck(0.0, 0.0, 1.0, 0)
-    verts = scene.model.vertices
-    bbox = np.stack([verts.min(0), verts.max(0)], 0)
-    win = _box_union(mask, K, R, t, bbox, depth.shape)
+    win = _window(obs, R, t, scene.bounds)
     if win is None:
         return DepthCheck(0.0, 0.0, 1.0, 0)
     x0, y0, x1, y1 = win
     stride = max(1, int(np.ceil(np.sqrt((x1 - x0) * (y1 - y0) / max_rays))))
     ys, xs = np.mgrid[y0:y1:stride, x0:x1:stride]
     xs, ys = xs.ravel(), ys.ravel()
-    d_cam = pixel_rays(K, xs, ys).astype(np.float32)
+    d_cam = pixel_rays(obs.K, xs, ys).astype(np.float32)
     o_m = (-R.T @ t).astype(np.float32)
     d_m = d_cam @ R.astype(np.float32)
     t_hit, _, _, _, hit = scene.cast(np.broadcast_to(o_m, d_m.shape), d_m)
     d_r = np.where(hit, t_hit, 0.0)  # z-depth: the ray directions have z = 1 in the camera frame
-    d_o = depth[ys, xs]
-    m = mask[ys, xs]
+    d_o = obs.depth[ys, xs]
+    m = obs.mask[ys, xs]
     tau = tau_frac * float(diameter)
     valid = d_o > 0
-    obs = m & valid
-    n_obs = int(obs.sum())
-    explained = float((obs & hit & (np.abs(d_r - d_o) < tau)).sum()) / max(1, n_obs)
+    seen = m & valid
+    n_seen = int(seen.sum())
     cov = hit & valid
     violation = float((cov & (d_r < d_o - tau)).sum()) / max(1, int(cov.sum()))
-    if n_obs == 0:
+    if n_seen == 0:
         return DepthCheck(0.0, 0.0, violation, len(xs))
+    explained = float((seen & hit & (np.abs(d_r - d_o) < tau)).sum()) / n_seen
     return DepthCheck(explained * (1.0 - violation), explained, violation, len(xs))
