@@ -5,7 +5,8 @@
 On the demo's synthetic test split (built-in objects, seed 1000; generated into ``OUT/synth`` if absent) and the
 real LM-O / TYO-L images (GT visible masks). For each K in ``--steps`` and H in ``--hypotheses``: BOP AR with
 ``select="fitness"`` and ``select="depth"`` (:mod:`flose.registration.verify`), seconds per object by stage, and
-``best-of-H``: the hypothesis closest to the ground truth (MSSD), the ceiling of any selector on the same samples.
+``best-of-H``: the hypothesis closest to the ground truth by MSSD (how much a better verifier could gain; not an
+exact AR ceiling, since AR also scores VSD and MSPD).
 ``--seed-sweep N``: on the real images (one object each), the largest K, H again with seeds 0..N-1 (MSSD /
 diameter per seed). Results: ``OUT/bench_hypotheses_SETS.json`` and ``.png``.
 """
@@ -30,8 +31,8 @@ from bench_pipeline import collect, gt_lookup, score  # noqa: E402
 
 
 class BestOfH(PoseEstimator):
-    """Diagnostic selector: keeps the hypothesis with the lowest MSSD to the ground truth (what a perfect
-    verifier would pick from the same samples). ``gt``: request key -> (R, t); ``syms``: obj_id -> (Rs, ts)."""
+    """Diagnostic selector: keeps the hypothesis with the lowest MSSD to the ground truth (what a verifier
+    that knew the MSSD would pick from the same samples). ``gt``: request key -> (R, t); ``syms``: obj_id -> (Rs, ts)."""
 
     def __init__(self, *args, gt=None, syms=None, **kw):
         super().__init__(*args, **kw)
