@@ -223,3 +223,29 @@ def test_hypotheses_share_the_condition_and_depth_selection_rejects_flips(setup)
         assert e.ok and err < 0.05, (r.key, err)
     with pytest.raises(FloseInputError, match="selection"):
         PoseEstimator(run, select="best")
+
+
+def test_points_per_flow_sample_can_be_lowered(setup):
+    """--points N: the flow and the solver see N target points (fewer than the checkpoint's N = faster), and the
+    oracle pipeline stays accurate; nonsense values are refused clearly."""
+    from flose.eval.metrics import mssd
+    from flose.geometry.symmetry import symmetry_transformations
+
+    data, run = setup
+    ds = BopDataset(data)
+    gt = _gt(ds)
+    fr = ds.frame("test", ds.scene_ids("test")[0], 0, masks="mask_visib")
+    g = max(fr.gts, key=lambda g: fr.masks_visib[g.gt_id].sum())
+    req = PoseRequest(fr.depth, fr.camera, ds.model(g.obj_id), ds.models_info[g.obj_id].diameter, rgb=fr.rgb,
+                      mask=fr.masks_visib[g.gt_id], key=(fr.scene_id, fr.im_id, g.obj_id, g.gt_id))
+    default = PoseEstimator(run, steps=1)
+    est = OracleFlowEstimator(run, steps=1, gt=gt, points=default.cfg.n_points // 2)
+    assert est.n_points == default.cfg.n_points // 2 and default.n_points == default.cfg.n_points
+    (e,) = est.estimate([req])
+    assert e.T_mm.shape == (default.cfg.n_points // 2, 3) and e.T_hat_mm.shape == e.T_mm.shape
+    R, t = gt[req.key]
+    Rs, ts = symmetry_transformations(ds.models_info[g.obj_id].symmetries)
+    assert e.ok and mssd(e.R, e.t, R, t, req.model.vertices, Rs, ts) / req.diameter < 0.05
+    for bad in (0, 8):
+        with pytest.raises(FloseInputError, match="points per flow sample"):
+            PoseEstimator(run, points=bad)

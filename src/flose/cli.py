@@ -207,6 +207,7 @@ def predict(
     solver: str = typer.Option("ransac+icp", "--solver", help="svd | svd+icp | ransac | ransac+icp | fpfh+icp | ..."),
     hypotheses: int = typer.Option(1, "--hypotheses", help="flow samples per object (1 = the paper); --select picks one"),
     select: str = typer.Option("fitness", "--select", help="fitness (ICP fitness, the paper's criterion) | depth (rendered model vs observed depth)"),
+    points: Optional[int] = typer.Option(None, "--points", help="target/query points per flow sample (default: the checkpoint's N; fewer = faster)"),
     resume: bool = typer.Option(True, "--resume/--no-resume", help="skip images already in FILE.csv.partial.jsonl"),
     max_images: Optional[int] = typer.Option(None, "--max-images"),
     overlays: Optional[Path] = typer.Option(None, "--overlays", help="folder for one overlay PNG per image"),
@@ -222,7 +223,7 @@ def predict(
     if (dataset is None) == (input_dir is None):
         raise FloseInputError(None, "pass exactly one of --dataset and --input", "--dataset DIR --out FILE.csv, or --input DIR --out OUT_DIR")
     est = PoseEstimator(checkpoint, steps=steps, solver=solver, hypotheses=hypotheses, select=select, device=device, threads=threads,
-                        allow_unseen=allow_unseen)
+                        allow_unseen=allow_unseen, points=points)
     c = _console()
     if input_dir is not None:
         e = predict_example(est, input_dir, out)
@@ -262,6 +263,7 @@ def demo(
     steps: int = typer.Option(10, "--steps", help="Euler steps K"),
     hypotheses: int = typer.Option(1, "--hypotheses", help="flow samples per object (1 = the paper)"),
     select: str = typer.Option("fitness", "--select", help="fitness | depth: how one of the hypotheses is kept"),
+    points: Optional[int] = typer.Option(None, "--points", help="target/query points per flow sample (default: the checkpoint's N; fewer = faster)"),
     real: Path = typer.Option(Path("../shared/data/real"), "--real", help="folder with the real lmo/ and tyol/ test sets"),
     threads: Optional[int] = typer.Option(None, "--threads"),
 ):
@@ -269,7 +271,8 @@ def demo(
     from flose.demo import run_demo
 
     run_demo(out, seed=seed, scenes=scenes, images_per_scene=images_per_scene, console=_console(),
-             checkpoint=checkpoint, steps=steps, real_root=real, threads=threads, hypotheses=hypotheses, select=select)
+             checkpoint=checkpoint, steps=steps, real_root=real, threads=threads, hypotheses=hypotheses, select=select,
+             points=points)
 
 
 def main(argv: list[str] | None = None) -> int:

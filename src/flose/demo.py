@@ -54,7 +54,7 @@ def _run_split(c, est, data: Path, out: Path, name: str, overlays: bool = True) 
 
 def run_demo(out: Path, seed: int = 0, scenes: int = 3, images_per_scene: int = 5, console=None,
              checkpoint: Path | None = None, steps: int = 10, real_root: Path | None = Path("../shared/data/real"),
-             threads: int | None = None, hypotheses: int = 1, select: str = "fitness") -> dict:
+             threads: int | None = None, hypotheses: int = 1, select: str = "fitness", points: int | None = None) -> dict:
     from rich.console import Console
 
     from flose.data.synth import generate_dataset
@@ -63,8 +63,8 @@ def run_demo(out: Path, seed: int = 0, scenes: int = 3, images_per_scene: int = 
     c = console or Console()
     out = Path(out)
     t0 = time.perf_counter()
-    est = PoseEstimator(checkpoint, steps=steps, threads=threads, hypotheses=hypotheses, select=select)
-    c.print(f"checkpoint: {est.run_dir} (K = {steps} Euler steps, solver {est.solver}"
+    est = PoseEstimator(checkpoint, steps=steps, threads=threads, hypotheses=hypotheses, select=select, points=points)
+    c.print(f"checkpoint: {est.run_dir} (K = {steps} Euler steps, N = {est.n_points} points, solver {est.solver}"
             + (f", {hypotheses} hypotheses per object, select by {select})" if hypotheses > 1 else ")"))
     data = out / "synth"
     c.rule("1. synthetic BOP test split (built-in objects)")
@@ -92,7 +92,7 @@ def run_demo(out: Path, seed: int = 0, scenes: int = 3, images_per_scene: int = 
     total = time.perf_counter() - t0
     report["total_seconds"] = total
     report["settings"] = {"checkpoint": str(est.run_dir), "steps": steps, "solver": est.solver, "hypotheses": hypotheses,
-                          "select": select, "threads": threads}
+                          "select": select, "points": est.n_points, "threads": threads}
     from flose.data.io import write_json
 
     write_json(out / "demo_report.json", report)

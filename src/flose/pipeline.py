@@ -143,13 +143,17 @@ class PoseEstimator:
     per object (different noise). select: how the best of several hypotheses is picked: ``"fitness"`` (ICP
     fitness, the paper's criterion) or ``"depth"`` (:func:`flose.registration.verify.depth_consistency`: the
     rendered model against the observed depth, ties broken by fitness; beyond the paper).
+    points: target and query points N per flow sample (None: the N the checkpoint was trained with). Fewer
+    points make every flow step cheaper (attention ~N^2, the rest ~N); the packaged checkpoint (trained with
+    N = 256) keeps most of its accuracy at 128 (README, "Several hypotheses per object"), not at 64.
     cache_dir: where per-object query features are cached (default: ``RUN/features`` when writable, else
     ``~/.cache/flose/features``). threads: torch CPU threads (None: leave torch's setting).
     """
 
     def __init__(self, checkpoint: str | Path | None = None, steps: int = 10, solver: str = "ransac+icp",
                  params: SolverParams | None = None, hypotheses: int = 1, device: str = "cpu", seed: int = 0,
-                 select: str = "fitness", cache_dir: str | Path | None = None, threads: int | None = None, allow_unseen: bool = False):
+                 select: str = "fitness", cache_dir: str | Path | None = None, threads: int | None = None, allow_unseen: bool = False,
+                 points: int | None = None):
         from flose.features.appearance import PCAProjector
         from flose.train import load_model
 
@@ -174,6 +178,10 @@ class PoseEstimator:
             raise FloseInputError(None, f"unknown hypothesis selection {select!r}", "use select='fitness' or 'depth'",
                                   field="select")
         self.select = select
+        self.n_points = int(points) if points is not None else int(self.cfg.n_points)
+        if not 16 <= self.n_points <= 65536:
+            raise FloseInputError(None, f"points per flow sample must be in 16..65536, got {points}",
+                                  f"leave it unset (the checkpoint's {self.cfg.n_points}) or pass e.g. 128", field="points")
         self.allow_unseen = allow_unseen
         self.backend = None
         self.pca = None
@@ -274,7 +282,7 @@ class PoseEstimator:
         if valid:
             for i in valid:
                 rng = np.random.default_rng([self.seed, i])
-                samples.append(make_sample(states[i].qs, clouds[i], self.cfg.n_points, rng))
+                samples.append(make_sample(states[i].qs, clouds[i], self.n_points, rng))
             from flose.model import collate
 
             H = self.hypotheses

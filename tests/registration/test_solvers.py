@@ -8,7 +8,7 @@ import torch
 
 from flose.data.objects import builtin_objects
 from flose.geometry.rigid import axis_angle_to_R, compose, random_rotation, rotation_angle_deg
-from flose.registration import (ModelIndex, SolverParams, available_methods, fpfh_ransac_icp, icp, kabsch_batched,
+from flose.registration import (ModelIndex, SolverParams, available_methods, fpfh_ransac_icp, icp, icp_batch, IcpJob, kabsch_batched,
                                 kabsch_triplets, o3d_icp, ransac, ransac_batch, solve_pose, solve_pose_batch)
 from flose.registration.synthetic import make_problem, pose_errors
 
@@ -180,6 +180,50 @@ def test_batched_objects_equal_per_object(objects, confidence):
         rs = solve_pose(T, Th, Q, "ransac+icp", params=params)
         assert np.allclose(rs.R, rb.R, atol=1e-9) and np.allclose(rs.t, rb.t, atol=1e-7)
         assert rs.iterations == rb.iterations and rb.info["batch_size"] == 4
+
+
+@pytest.mark.parametrize("mode", ["point_to_point", "point_to_plane"])
+def test_icp_batch_equals_one_problem_at_a_time(objects, mode):
+    """Hypotheses of two objects (sharing a ModelIndex each) with different starts, sizes and a too-small
+    target: every problem keeps its own iterations, stop reason and pose; each model is queried once per
+    iteration for all of its problems."""
+    rng = np.random.default_rng(11)
+    params = SolverParams(icp_mode=mode)
+    jobs = []
+    for oid, n in ((1, 400), (7, 250)):
+        pr = make_problem(objects[oid], rng, n=n, outlier_frac=0.1)
+        mi = ModelIndex(pr.Q, pr.Q_normals)
+        for k in range(5):
+            dR = axis_angle_to_R(rng.normal(size=3), np.radians(rng.uniform(3, 40)))
+            R0, t0 = compose(dR, rng.normal(size=3) * 8.0, pr.R_gt, pr.t_gt)
+            jobs.append(IcpJob(pr.T, mi, R0, t0))
+    jobs.append(IcpJob(pr.T[:2], mi, pr.R_gt, pr.t_gt))  # too few points: reported, not crashing the batch
+
+    class Counting:  # counts the KD-tree calls of a model
+        def __init__(self, tree):
+            self.tree, self.calls = tree, 0
+
+        def query(self, *a, **kw):
+            self.calls += 1
+            return self.tree.query(*a, **kw)
+
+    models = [jobs[0].model, jobs[5].model]
+    for m in models:
+        m._tree = Counting(m.tree)
+    batch = icp_batch(jobs, params)
+    calls = [m.tree.calls for m in models]
+    for m in models:
+        m._tree = m.tree.tree
+    singles = [icp(j.T, j.model, j.R0, j.t0, params) for j in jobs]
+    for b, s in zip(batch, singles):
+        assert np.allclose(b.R, s.R, atol=1e-9) and np.allclose(b.t, s.t, atol=1e-6)
+        assert b.iterations == s.iterations and b.converged == s.converged and b.message == s.message
+        assert b.fitness == pytest.approx(s.fitness) and b.rmse == pytest.approx(s.rmse, abs=1e-9)
+    assert not batch[-1].converged and "need >= 3 points" in batch[-1].message
+    assert len({b.iterations for b in batch[:-1]}) > 2  # problems stopped at their own iteration
+    assert max(b.iterations for b in batch) < params.icp_iterations
+    for c, group in zip(calls, (batch[:5], batch[5:10])):  # at most one query per model and iteration
+        assert c <= 1 + max(b.iterations for b in group)
 
 
 def test_degenerate_inputs_are_flagged_not_crashing():

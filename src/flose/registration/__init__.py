@@ -30,7 +30,7 @@ Why (``benchmarks/bench_registration.py``, 2 CPU cores under a load average of ~
 """
 
 from flose.registration.batched_ransac import RansacOutput, kabsch_batched, kabsch_triplets, ransac, ransac_batch
-from flose.registration.icp_refine import IcpOutput, evaluate, icp
+from flose.registration.icp_refine import IcpJob, IcpOutput, evaluate, icp, icp_batch
 from flose.registration.o3d_ref import fpfh_ransac_icp, o3d_icp, o3d_ransac
 from flose.registration.solve import (DEFAULT_METHOD, available_methods, register_initialiser, register_refiner,
                                       solve_pose, solve_pose_batch)
@@ -41,6 +41,7 @@ __all__ = [
     "DEFAULT_METHOD",
     "DepthCheck",
     "DepthObservation",
+    "IcpJob",
     "IcpOutput",
     "ModelIndex",
     "PoseResult",
@@ -51,6 +52,7 @@ __all__ = [
     "evaluate",
     "fpfh_ransac_icp",
     "icp",
+    "icp_batch",
     "kabsch_batched",
     "kabsch_triplets",
     "o3d_icp",

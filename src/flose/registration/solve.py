@@ -74,10 +74,12 @@ class Stage:
 Initialiser = Callable[[Problem], Stage]
 BatchInitialiser = Callable[[Sequence[Problem]], list]
 Refiner = Callable[[Problem, np.ndarray, np.ndarray], Stage]
+BatchRefiner = Callable[[Sequence[Problem], Sequence[Stage]], list]
 
 _INITIALISERS: dict[str, Initialiser] = {}
 _BATCH_INITIALISERS: dict[str, BatchInitialiser] = {}
 _REFINERS: dict[str, Refiner] = {}
+_BATCH_REFINERS: dict[str, BatchRefiner] = {}
 _NEEDS_CORRESPONDENCES: dict[str, bool] = {}
 
 
@@ -96,11 +98,14 @@ def register_initialiser(name: str, *, batched: BatchInitialiser | None = None, 
     return deco
 
 
-def register_refiner(name: str):
-    """Decorator: register ``fn(problem, R, t) -> Stage`` as the pose refiner ``name``."""
+def register_refiner(name: str, *, batched: BatchRefiner | None = None):
+    """Decorator: register ``fn(problem, R, t) -> Stage`` as the pose refiner ``name``.
+    ``batched``: optional ``fn(problems, initial_stages) -> list[Stage]`` used by :func:`solve_pose_batch`."""
 
     def deco(fn: Refiner) -> Refiner:
         _REFINERS[name] = fn
+        if batched is not None:
+            _BATCH_REFINERS[name] = batched
         return fn
 
     return deco
@@ -178,11 +183,28 @@ def _init_fpfh(pb: Problem) -> Stage:
 # ------------------------------------------------------------------------------------------------
 
 
-@register_refiner("icp")
-def _ref_icp(pb: Problem, R: np.ndarray, t: np.ndarray) -> Stage:
-    o = _icp.icp(pb.P, pb.model, R, t, pb.params, max_distance=pb.icp_threshold)
+def _stage_from_icp(pb: Problem, o: _icp.IcpOutput) -> Stage:
     return Stage(o.R, o.t, ok=True, message=o.message, iterations={"icp": o.iterations}, seconds={"icp": o.seconds},
                  info={"icp_converged": o.converged, "icp_mode": pb.params.icp_mode}, fitness=o.fitness, rmse=o.rmse)
+
+
+def _ref_icp_batch(pbs: Sequence[Problem], inits: Sequence[Stage]) -> list[Stage]:
+    """All problems in one :func:`flose.registration.icp_refine.icp_batch` call per parameter set."""
+    out: list[Stage | None] = [None] * len(pbs)
+    by_params: dict[SolverParams, list[int]] = {}
+    for k, pb in enumerate(pbs):
+        by_params.setdefault(pb.params, []).append(k)
+    for params, ks in by_params.items():
+        jobs = [_icp.IcpJob(pbs[k].P, pbs[k].model, inits[k].R, inits[k].t, pbs[k].icp_threshold) for k in ks]
+        for k, o in zip(ks, _icp.icp_batch(jobs, params)):
+            out[k] = _stage_from_icp(pbs[k], o)
+    return out
+
+
+@register_refiner("icp", batched=_ref_icp_batch)
+def _ref_icp(pb: Problem, R: np.ndarray, t: np.ndarray) -> Stage:
+    """Our vectorised ICP (:func:`flose.registration.icp_refine.icp`)."""
+    return _ref_icp_batch([pb], [Stage(R, t)])[0]
 
 
 @register_refiner("o3d-icp")
@@ -288,8 +310,10 @@ def solve_pose_batch(items: Sequence, method: str = DEFAULT_METHOD, *, params: S
     """Several objects (e.g. all detections of one image) at once.
 
     items: sequence of ``(T, T_hat, Q)`` or ``(T, T_hat, Q, Q_normals)`` with different N per object
-    (Q may be a :class:`ModelIndex`). The initialiser runs batched when it supports it (``ransac``: one padded
-    batch, each object getting exactly the result it would get alone); refinement runs per object.
+    (Q may be a :class:`ModelIndex`). The initialiser and the refiner run batched when they support it
+    (``ransac``: one padded batch, each object getting exactly the result it would get alone; ``icp``: one
+    :func:`flose.registration.icp_refine.icp_batch`, each problem following its own ICP rules; pass the same
+    ModelIndex for problems of the same object so that they share KD-tree queries).
     ``seconds`` of a batched stage are the batch time divided by the number of objects.
     """
     t_start = time.perf_counter()
@@ -315,10 +339,19 @@ def solve_pose_batch(items: Sequence, method: str = DEFAULT_METHOD, *, params: S
         solved = iter([_INITIALISERS[init_name](pb) for pb in good])
     inits = [_fail_stage(pb, why) if why else next(solved) for pb, why in zip(pbs, reasons)]
     shared = (t_prep + time.perf_counter() - t_init) / max(1, len(pbs))
+    refs: list[Stage | None] = [None] * len(pbs)
+    if ref_name in _BATCH_REFINERS:
+        t_ref = time.perf_counter()
+        todo = [k for k, init in enumerate(inits) if init.ok]
+        for k, st in zip(todo, _BATCH_REFINERS[ref_name]([pbs[k] for k in todo], [inits[k] for k in todo])):
+            refs[k] = st
+        shared += (time.perf_counter() - t_ref) / max(1, len(pbs))
     out = []
-    for pb, init in zip(pbs, inits):
+    for k, (pb, init) in enumerate(zip(pbs, inits)):
         t0 = time.perf_counter()
-        ref = _REFINERS[ref_name](pb, init.R, init.t) if (ref_name and init.ok) else None
+        ref = refs[k]
+        if ref is None and ref_name and init.ok and ref_name not in _BATCH_REFINERS:
+            ref = _REFINERS[ref_name](pb, init.R, init.t)
         res = _finish(pb, method, init, ref, t0, shared)
         res.info["batch_size"] = len(pbs)
         out.append(res)
