@@ -297,10 +297,9 @@ class _BatchNeighbours:
     def _query(self, sel: np.ndarray) -> None:
         """Query the points of the (B, Nm) mask ``sel``, one KD call per group."""
         self.queried += sel.sum(1)
-        gsel = self.group_of[:, None] == np.arange(len(self.groups))[None, :]  # (B, G)
+        one = len(self.groups) == 1
         for g, (model, dm) in enumerate(self.groups):
-            m = sel & gsel[:, g][:, None]
-            bi, ni = np.nonzero(m)
+            bi, ni = np.nonzero(sel if one else sel & (self.group_of == g)[:, None])
             if len(bi) == 0:
                 continue
             pts = self.X[bi, ni]
@@ -334,6 +333,9 @@ class _BatchNeighbours:
 
     def _members(self, idx: np.ndarray):
         """(group, positions k in idx, problems idx[k]) for each group with problems in ``idx``."""
+        if len(self.groups) == 1:
+            yield 0, slice(None), idx
+            return
         g_of = self.group_of[idx]
         for g in np.unique(g_of):
             k = np.nonzero(g_of == g)[0]
