@@ -54,13 +54,14 @@ def run(name, ds_root, a, out, report):
             for sel in (("fitness",) if H == 1 else a.selects.split(",")):
                 if sel == "best-of-H":
                     syms = {o: symmetry_transformations(ds.models_info[o].symmetries) for o in ds.models_info}
-                    est = BestOfH(a.checkpoint, steps=K, hypotheses=H, threads=a.threads, points=a.points, gt=gt, syms=syms)
+                    est = BestOfH(a.checkpoint, steps=K, hypotheses=H, threads=a.threads, points=a.points, draws=a.draws, gt=gt, syms=syms)
                 else:
-                    est = PoseEstimator(a.checkpoint, steps=K, hypotheses=H, select=sel, threads=a.threads, points=a.points)
+                    est = PoseEstimator(a.checkpoint, steps=K, hypotheses=H, select=sel, threads=a.threads, points=a.points, draws=a.draws)
                 t0 = time.perf_counter()
                 items = collect(est, ds, max_images=a.max_images)
                 wall = time.perf_counter() - t0
-                key = f"K={K} H={H} " + (f"N={a.points} " if a.points else "") + sel
+                key = (f"K={K} H={H} " + (f"N={a.points} " if a.points else "")
+                       + ("per-hypothesis-draws " if a.draws != "shared" else "") + sel)
                 res[key] = {**score(ds_root, [(r.key, e.R, e.t, e.score, dt) for r, e, dt in items], out / f"{name}_{key.replace(' ', '_')}.csv",
                                   subset=a.max_images is not None),
                             "seconds_per_object": {k: float(np.mean([e.times.get(k, 0) for _, e, _ in items]))
@@ -79,7 +80,7 @@ def seed_sweep(name, ds_root, a, report):
     for sel in ("fitness", "depth"):
         errs = []
         for seed in range(a.seed_sweep):
-            est = PoseEstimator(a.checkpoint, steps=K, hypotheses=H, select=sel, seed=seed, threads=a.threads, points=a.points)
+            est = PoseEstimator(a.checkpoint, steps=K, hypotheses=H, select=sel, seed=seed, threads=a.threads, points=a.points, draws=a.draws)
             for r, e, _ in collect(est, ds):
                 R, t = gt[r.key]
                 Rs, ts = symmetry_transformations(ds.models_info[int(r.model.obj_id)].symmetries)
@@ -125,6 +126,7 @@ def main():
     ap.add_argument("--real", type=Path, default=Path("../shared/data/real"))
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--points", type=int, default=None, help="points per flow sample (default: the checkpoint's N)")
+    ap.add_argument("--draws", default="shared", help="shared | per-hypothesis (each hypothesis its own point subsample)")
     ap.add_argument("--selects", default="fitness,depth,best-of-H", help="selections to run for H > 1")
     ap.add_argument("--seed-sweep", type=int, default=0, help="real sets: repeat the largest K, H with this many seeds")
     ap.add_argument("--max-images", type=int, default=None, help="first images of each set only (quick runs)")
@@ -138,7 +140,7 @@ def main():
         ds_root = a.out / "synth"
         if not (ds_root / "test").is_dir():
             generate_dataset(ds_root, scenes=3, images_per_scene=5, seed=1000, splits=("test",), overwrite=True)
-    report = {"checkpoint": a.checkpoint or "packaged default", "points": a.points or "checkpoint's N"}
+    report = {"checkpoint": a.checkpoint or "packaged default", "points": a.points or "checkpoint's N", "draws": a.draws}
     sets = a.sets.split(",")
     if "synthetic" in sets:
         run("synthetic", ds_root, a, a.out, report)
@@ -149,7 +151,8 @@ def main():
                 seed_sweep(nm, a.real / nm, a, report)
         else:
             print(f"skipping real {nm}: {a.real / nm} not found (run from the repo root or pass --real)", flush=True)
-    stem = a.out / (f"bench_hypotheses_{'_'.join(sets)}" + (f"_N{a.points}" if a.points else ""))
+    stem = a.out / (f"bench_hypotheses_{'_'.join(sets)}" + (f"_N{a.points}" if a.points else "")
+                    + ("_per-hypothesis" if a.draws != "shared" else ""))
     stem.with_suffix(".json").write_text(json.dumps(report, indent=2))
     plot(report, stem.with_suffix(".png"))
 

@@ -249,3 +249,31 @@ def test_points_per_flow_sample_can_be_lowered(setup):
     for bad in (0, 8):
         with pytest.raises(FloseInputError, match="points per flow sample"):
             PoseEstimator(run, points=bad)
+
+
+def test_per_hypothesis_draws_condition_each_sample(setup):
+    """draws='per-hypothesis': every hypothesis gets its own subsample of T and Q (one conditioning per sample);
+    the oracle pipeline stays accurate and a bad value is refused."""
+    from flose.eval.metrics import mssd
+    from flose.geometry.symmetry import symmetry_transformations
+
+    data, run = setup
+    ds = BopDataset(data)
+    gt = _gt(ds)
+    fr = ds.frame("test", ds.scene_ids("test")[0], 0, masks="mask_visib")
+    g = max(fr.gts, key=lambda g: fr.masks_visib[g.gt_id].sum())
+    req = PoseRequest(fr.depth, fr.camera, ds.model(g.obj_id), ds.models_info[g.obj_id].diameter, rgb=fr.rgb,
+                      mask=fr.masks_visib[g.gt_id], key=(fr.scene_id, fr.im_id, g.obj_id, g.gt_id))
+    est = OracleFlowEstimator(run, steps=1, gt=gt, hypotheses=3, select="depth", draws="per-hypothesis")
+    seen = []
+    orig_cond, orig_flow = est.model.condition, est.flow_samples
+    est.model.condition = lambda b, **kw: seen.append(b["q"].shape[0]) or orig_cond(b, **kw)
+    drawn = []
+    est.flow_samples = lambda b, c, samples, reqs: drawn.extend(s.t for s in samples) or orig_flow(b, c, samples, reqs)
+    (e,) = est.estimate([req])
+    assert seen == [3] and len(drawn) == 3 and not np.allclose(drawn[0], drawn[1])  # three different subsamples
+    R, t = gt[req.key]
+    Rs, ts = symmetry_transformations(ds.models_info[g.obj_id].symmetries)
+    assert e.ok and mssd(e.R, e.t, R, t, req.model.vertices, Rs, ts) / req.diameter < 0.05
+    with pytest.raises(FloseInputError, match="point draws"):
+        PoseEstimator(run, draws="random")

@@ -146,6 +146,9 @@ class PoseEstimator:
     points: target and query points N per flow sample (None: the N the checkpoint was trained with). Fewer
     points make every flow step cheaper (attention ~N^2, the rest ~N); the packaged checkpoint (trained with
     N = 256) keeps most of its accuracy at 128 (README, "Several hypotheses per object"), not at 64.
+    draws: ``"shared"`` (one subsample of T and Q per object, its conditioning shared by the H hypotheses) or
+    ``"per-hypothesis"`` (each hypothesis draws its own subsample: more varied hypotheses, one encoder pass per
+    hypothesis).
     cache_dir: where per-object query features are cached (default: ``RUN/features`` when writable, else
     ``~/.cache/flose/features``). threads: torch CPU threads (None: leave torch's setting).
     """
@@ -153,7 +156,7 @@ class PoseEstimator:
     def __init__(self, checkpoint: str | Path | None = None, steps: int = 10, solver: str = "ransac+icp",
                  params: SolverParams | None = None, hypotheses: int = 1, device: str = "cpu", seed: int = 0,
                  select: str = "fitness", cache_dir: str | Path | None = None, threads: int | None = None, allow_unseen: bool = False,
-                 points: int | None = None):
+                 points: int | None = None, draws: str = "shared"):
         from flose.features.appearance import PCAProjector
         from flose.train import load_model
 
@@ -182,6 +185,10 @@ class PoseEstimator:
         if not 16 <= self.n_points <= 65536:
             raise FloseInputError(None, f"points per flow sample must be in 16..65536, got {points}",
                                   f"leave it unset (the checkpoint's {self.cfg.n_points}) or pass e.g. 128", field="points")
+        if draws not in ("shared", "per-hypothesis"):
+            raise FloseInputError(None, f"unknown point draws {draws!r}", "use draws='shared' or 'per-hypothesis'",
+                                  field="draws")
+        self.draws = draws
         self.allow_unseen = allow_unseen
         self.backend = None
         self.pca = None
@@ -280,31 +287,35 @@ class PoseEstimator:
         valid = [i for i in range(n) if clouds[i] is not None]
         results: list[PoseEstimate | None] = [None] * n
         if valid:
+            H = self.hypotheses
+            redraw = self.draws == "per-hypothesis" and H > 1
             for i in valid:
-                rng = np.random.default_rng([self.seed, i])
-                samples.append(make_sample(states[i].qs, clouds[i], self.n_points, rng))
+                if redraw:  # hypothesis h of object i: its own subsample of T and Q
+                    samples.extend(make_sample(states[i].qs, clouds[i], self.n_points, np.random.default_rng([self.seed, i, h]))
+                                   for h in range(H))
+                else:
+                    samples.append(make_sample(states[i].qs, clouds[i], self.n_points, np.random.default_rng([self.seed, i])))
             from flose.model import collate
 
-            H = self.hypotheses
             batch = collate(samples, self.cfg.feat_dim, self.device)
             with torch.no_grad():
                 te = time.perf_counter()
-                cond = self.model.condition(batch)  # once per object, shared by its H flow samples
-                if H > 1:
+                # once per object, shared by its H flow samples (per-hypothesis draws: once per sample)
+                cond = self.model.condition(batch)
+                if H > 1 and not redraw:
                     cond = cond.repeat(H)
                     batch = {k: v.repeat_interleave(H, 0) if torch.is_tensor(v) else v for k, v in batch.items()}
+                    samples = [s for s in samples for _ in range(H)]
                 times["encoder"] = time.perf_counter() - te
                 tf = time.perf_counter()
-                t_hat = self.flow_samples(batch, cond, [s for s in samples for _ in range(H)],
-                                          [requests[i] for i in valid for _ in range(H)])
+                t_hat = self.flow_samples(batch, cond, samples, [requests[i] for i in valid for _ in range(H)])
                 times["flow"] = time.perf_counter() - tf
             ts = time.perf_counter()
             items, diams = [], []
             for j, i in enumerate(valid):
-                s = samples[j]
-                T_mm = s.norm.target_to_mm(s.t)
                 for h in range(H):
-                    items.append((T_mm, s.norm.query_to_mm(t_hat[j * H + h]), states[i].index))
+                    s = samples[j * H + h]
+                    items.append((s.norm.target_to_mm(s.t), s.norm.query_to_mm(t_hat[j * H + h]), states[i].index))
                     diams.append(requests[i].diameter)
             sols = solve_pose_batch(items, self.solver, params=self.params, diameters=diams)
             times["solver"] = time.perf_counter() - ts

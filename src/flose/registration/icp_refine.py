@@ -1,7 +1,7 @@
 """Vectorised ICP of the target points T against the model points Q (numpy + scipy cKDTree).
 
 Neighbours are re-queried only for target points whose nearest model point may have changed since their
-last query (exact bound by the triangle inequality, see :class:`_BatchNeighbours`). Many problems (the
+last query (exact bound by the triangle inequality, see :class:`_Batch`). Many problems (the
 hypotheses of every object of an image) run at once (:func:`icp_batch`): each follows its own rules, the
 KD-tree queries of problems on the same model are one call per iteration, the updates one batched SVD.
 
@@ -100,124 +100,224 @@ def icp_batch(jobs: list[IcpJob], params: SolverParams = SolverParams()) -> list
     Each problem follows exactly the rules of :func:`icp` (its own convergence test, cycle detection and
     iteration count); what is shared is the work: one KD-tree query per model and iteration for the target
     points of all its problems that need one, and one batched 3x3 SVD (or 6x6 solve) for every problem's
-    update. The per-iteration cost of a problem falls from ~0.9 ms (a query call, a Kabsch and the bookkeeping
-    on their own) to a fraction of it. ``seconds`` of each output is the batch time divided by the problems.
+    update. The arrays hold the running problems only (a problem that stops is dropped from them), so an
+    iteration costs a fixed number of numpy calls however many problems run. ``seconds`` of each output is the
+    batch time divided by the problems.
     """
     t_start = time.perf_counter()
     B = len(jobs)
     if B == 0:
         return []
     plane = params.icp_mode == "point_to_plane"
-    Ps = [np.ascontiguousarray(_to_numpy(j.T)) for j in jobs]
-    ns = np.array([len(p) for p in Ps])
-    Nm = max(1, int(ns.max()))
-    P = np.zeros((B, Nm, 3))
-    valid = np.zeros((B, Nm), dtype=bool)
-    for b, p in enumerate(Ps):
-        P[b, :len(p)] = p
-        valid[b, :len(p)] = True
-    R = np.stack([np.asarray(j.R0, dtype=np.float64).reshape(3, 3) for j in jobs])
-    t = np.stack([np.asarray(j.t0, dtype=np.float64).reshape(3) for j in jobs])
-    dmax = np.array([float(params.icp_max_distance if j.max_distance is None else j.max_distance) for j in jobs])
-    # absolute floor of the relative tests (exact data: rmse ~ 1e-13 fluctuates by 100 %)
-    floor = np.array([1e-9 * float(np.sqrt(((p - p.mean(0)) ** 2).sum(1).mean()) + 1e-300) if len(p) else 0.0
-                      for p in Ps])
-    groups: dict[tuple, list[int]] = {}
-    for b, j in enumerate(jobs):
-        groups.setdefault((id(j.model), dmax[b]), []).append(b)
-    nn = _BatchNeighbours(jobs, groups, dmax, params.icp_workers, params.icp_reuse_neighbours, valid)
-    X = P @ np.transpose(R, (0, 2, 1)) + t[:, None, :]
-    nn.start(X)
-    d, jj = nn.matches()
-    fit, rmse = _fit_rmse_b(d, ns)
     out: list[IcpOutput | None] = [None] * B
-    active = np.ones(B, dtype=bool)
-    iters = np.zeros(B, dtype=int)
-    msg = [""] * B
-    last_key = [None] * B
-    seen: list[dict] = [dict() for _ in range(B)]
-    poses: list[list] = [[] for _ in range(B)]
-    for b in range(B):
-        if ns[b] < 3:
-            out[b] = IcpOutput(R[b].copy(), t[b].copy(), 0.0, 0.0, 0, False, 0.0, f"need >= 3 points, got {ns[b]}")
-            active[b] = False
-            continue
-        last_key[b] = np.where(np.isfinite(d[b, :ns[b]]), jj[b, :ns[b]], -1).tobytes()
-        seen[b][last_key[b]] = 0
-        poses[b].append((fit[b], rmse[b], R[b].copy(), t[b].copy()))
-
-    def finish(b, converged):
-        out[b] = IcpOutput(R[b].copy(), t[b].copy(), float(fit[b]), float(rmse[b]), int(iters[b]), converged, 0.0,
-                           msg[b], int(nn.queried[b]))
-        active[b] = False
-
-    for it in range(1, int(params.icp_iterations) + 1):
-        idx = np.nonzero(active)[0]
-        if len(idx) == 0:
-            break
-        ok = np.isfinite(d[idx])
-        cnt = ok.sum(1)
-        few = cnt < 3
-        for k in np.nonzero(few)[0]:
-            b = idx[k]
-            msg[b] = "fewer than 3 target points within the ICP distance"
-            finish(b, False)
-        if few.any():
-            idx, ok = idx[~few], ok[~few]
-            if len(idx) == 0:
-                break
-        src = X[idx]
-        w = ok.astype(np.float64)[..., None]
-        dst = nn.gather(idx, "points") * w  # unmatched rows read some model point; w masks them
-        if plane:
-            dR, dt = _point_to_plane_steps(src, dst, nn.gather(idx, "normals") * w, w)
+    Ps = [np.ascontiguousarray(_to_numpy(j.T)) for j in jobs]
+    R0 = [np.asarray(j.R0, dtype=np.float64).reshape(3, 3).copy() for j in jobs]
+    t0 = [np.asarray(j.t0, dtype=np.float64).reshape(3).copy() for j in jobs]
+    run = []
+    for b, p in enumerate(Ps):
+        if len(p) < 3:
+            out[b] = IcpOutput(R0[b], t0[b], 0.0, 0.0, 0, False, 0.0, f"need >= 3 points, got {len(p)}")
         else:
-            dR, dt = _kabsch_steps(src, dst, w)
-        R[idx] = dR @ R[idx]
-        t[idx] = np.einsum("bij,bj->bi", dR, t[idx]) + dt
-        X[idx] = P[idx] @ np.transpose(R[idx], (0, 2, 1)) + t[idx][:, None, :]
-        nn.move(X, idx)
-        d_new, j_new = nn.matches(idx)
-        d[idx], jj[idx] = d_new, j_new
-        fit_new, rmse_new = _fit_rmse_b(d_new, ns[idx])
-        done = ((np.abs(fit_new - fit[idx]) <= params.icp_relative_fitness * np.maximum(fit[idx], 1e-12))
-                & (np.abs(rmse_new - rmse[idx]) <= np.maximum(params.icp_relative_rmse * rmse[idx], floor[idx])))
-        for k, b in enumerate(idx):
-            iters[b] = it
-            fb, rb = float(fit_new[k]), float(rmse_new[k])
-            poses[b].append((fb, rb, R[b].copy(), t[b].copy()))
-            n = ns[b]
-            key = np.where(np.isfinite(d[b, :n]), jj[b, :n], -1).tobytes()
-            if key == last_key[b]:  # same matches as the previous iteration: no cycle
-                seen[b][key] = it
-                first = it
-            else:
-                first = seen[b].setdefault(key, it)
-            last_key[b] = key
-            stop = bool(done[k])
-            if not stop and first < it:
-                # the matches cycle (period it - first; typical of point-to-plane): keep the best pose of the cycle
-                stop, msg[b] = True, f"stopped on a {it - first}-cycle of the matches"
-                fb, rb, Rb, tb = max(poses[b][first + 1:], key=lambda q: (q[0], -q[1]))
-                R[b], t[b] = Rb, tb
-            fit[b], rmse[b] = fb, rb
-            if stop:
-                finish(b, True)
-    for b in np.nonzero(active)[0]:  # iteration limit
-        finish(b, False)
+            run.append(b)
+    if run:
+        st = _Batch([jobs[b] for b in run], [Ps[b] for b in run], [R0[b] for b in run], [t0[b] for b in run], params)
+        for b, o in zip(run, st.solve(plane)):
+            out[b] = o
     per = (time.perf_counter() - t_start) / B
     for o in out:
         o.seconds = per
     return out
 
 
-def _fit_rmse_b(d: np.ndarray, n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Batched :func:`_fit_rmse`: d (B, Nm) distances (inf = unmatched or padding), n (B,) target sizes."""
-    ok = np.isfinite(d)
-    m = ok.sum(1)
-    sq = np.where(ok, d, 0.0) ** 2
-    rmse = np.sqrt(sq.sum(1) / np.maximum(m, 1))
-    return np.where(m > 0, m / np.maximum(n, 1), 0.0), np.where(m > 0, rmse, 0.0)
+class _Batch:
+    """The running ICP problems of :func:`icp_batch`, stacked: row k of every array is problem ``ids[k]``.
+
+    Nearest neighbours: exact nearest model point of every (moving) target point, re-queried only where it may
+    have changed. With ``icp_reuse_neighbours``, each KD query asks for the 2 nearest points within ``2 dmax``;
+    a point keeps its nearest neighbour ``j`` as long as its accumulated displacement stays below the margin
+    ``(d2 - d1) / 2`` (triangle inequality: no other model point can have become closer; ``d2 = 2 dmax`` when
+    the query found no second point), and a point with no model point within ``2 dmax`` stays unmatched until
+    it has moved by ``dmax``. Distances of kept matches are recomputed exactly, so the matches are those of a
+    full query (ties aside). Without reuse: one full query (k=1, within dmax) per iteration. Queries of the
+    problems that share a model (and distance) are one KD call.
+    """
+
+    def __init__(self, jobs, Ps, R0, t0, params: SolverParams):
+        self.params = params
+        B = len(jobs)
+        self.ns = np.array([len(p) for p in Ps])
+        Nm = int(self.ns.max())
+        self.P = np.zeros((B, Nm, 3))
+        self.valid = np.zeros((B, Nm), dtype=bool)
+        for k, p in enumerate(Ps):
+            self.P[k, :len(p)] = p
+            self.valid[k, :len(p)] = True
+        self.R, self.t = np.stack(R0), np.stack(t0)
+        self.dmax = np.array([float(params.icp_max_distance if j.max_distance is None else j.max_distance) for j in jobs])
+        # absolute floor of the relative tests (exact data: rmse ~ 1e-13 fluctuates by 100 %)
+        self.floor = np.array([1e-9 * float(np.sqrt(((p - p.mean(0)) ** 2).sum(1).mean()) + 1e-300) for p in Ps])
+        keys: dict[tuple, int] = {}
+        self.models = []
+        gid = []
+        for k, j in enumerate(jobs):
+            key = (id(j.model), self.dmax[k])
+            if key not in keys:
+                keys[key] = len(self.models)
+                self.models.append((j.model, self.dmax[k]))
+            gid.append(keys[key])
+        self.gid = np.array(gid)
+        self.ids = np.arange(B)
+        self.j = np.full((B, Nm), -1, dtype=np.int64)
+        self.margin = np.zeros((B, Nm))
+        self.acc = np.zeros((B, Nm))
+        self.queried = np.zeros(B, dtype=np.int64)
+        self._rows()
+
+    def _rows(self) -> None:
+        """Rows of each model group (after the problems changed)."""
+        self.rows = [(g, np.nonzero(self.gid == g)[0]) for g in np.unique(self.gid)]
+        if len(self.rows) == 1:
+            self.rows = [(self.rows[0][0], slice(None))]
+
+    def _keep(self, keep: np.ndarray) -> None:
+        """Drop the rows of the problems that stopped."""
+        for name in ("ns", "P", "valid", "R", "t", "dmax", "floor", "gid", "ids", "j", "margin", "acc", "X", "d",
+                     "Y", "fit", "rmse", "queried"):
+            setattr(self, name, getattr(self, name)[keep])
+        self._rows()
+
+    def _query(self, sel: np.ndarray) -> None:
+        for g, rows in self.rows:
+            model, dm = self.models[g]
+            m = sel[rows]
+            bi, ni = np.nonzero(m)
+            if len(bi) == 0:
+                continue
+            if not isinstance(rows, slice):
+                bi = rows[bi]
+            pts = self.X[bi, ni]
+            if not self.params.icp_reuse_neighbours:
+                d, jj = model.tree.query(pts, k=1, distance_upper_bound=dm, workers=self.params.icp_workers)
+                self.j[bi, ni] = np.where(np.isfinite(d), jj, -1)
+                continue
+            ub = 2.0 * dm
+            d, jj = model.tree.query(pts, k=2, distance_upper_bound=ub, workers=self.params.icp_workers)
+            d1, d2 = d[:, 0], d[:, 1]
+            found = np.isfinite(d1)
+            self.j[bi, ni] = np.where(found, jj[:, 0], -1)
+            with np.errstate(invalid="ignore"):
+                mg = np.where(np.isfinite(d2), 0.5 * (d2 - d1), 0.5 * (ub - d1))
+            self.margin[bi, ni] = np.where(found, mg, dm)
+            self.acc[bi, ni] = 0.0
+
+    def _match(self) -> None:
+        """Y: the matched model point of every target point (rows without a match read some model point);
+        d: exact distances, inf where >= dmax, unmatched or padding; fit / rmse per problem (Open3D's)."""
+        self.Y = np.empty_like(self.X)
+        for g, rows in self.rows:
+            self.Y[rows] = self.models[g][0].points[self.j[rows]]
+        diff = self.X - self.Y
+        d = np.sqrt(np.einsum("bij,bij->bi", diff, diff))
+        d[(d >= self.dmax[:, None]) | (self.j < 0) | ~self.valid] = np.inf
+        self.d = d
+        ok = np.isfinite(d)
+        m = ok.sum(1)
+        rmse = np.sqrt((np.where(ok, d, 0.0) ** 2).sum(1) / np.maximum(m, 1))
+        self.fit = np.where(m > 0, m / np.maximum(self.ns, 1), 0.0)
+        self.rmse = np.where(m > 0, rmse, 0.0)
+
+    def _transform(self) -> None:
+        self.X = self.P @ np.transpose(self.R, (0, 2, 1)) + self.t[:, None, :]
+
+    def solve(self, plane: bool) -> list[IcpOutput]:
+        params = self.params
+        B0 = len(self.ids)
+        res: list[IcpOutput | None] = [None] * B0
+        reuse = params.icp_reuse_neighbours
+        self._transform()
+        self._query(self.valid)
+        self.queried += self.valid.sum(1)
+        self._match()
+        iters = np.zeros(B0, dtype=int)
+        msg = [""] * B0
+        seen: list[dict] = [dict() for _ in range(B0)]
+        last_key = [b""] * B0
+        poses: list[list] = [[] for _ in range(B0)]
+        for k, b in enumerate(self.ids):
+            n = self.ns[k]
+            last_key[b] = np.where(np.isfinite(self.d[k, :n]), self.j[k, :n], -1).tobytes()
+            seen[b][last_key[b]] = 0
+            poses[b].append((self.fit[k], self.rmse[k], self.R[k].copy(), self.t[k].copy()))
+
+        def finish(k, converged):
+            b = self.ids[k]
+            res[b] = IcpOutput(self.R[k].copy(), self.t[k].copy(), float(self.fit[k]), float(self.rmse[k]),
+                               int(iters[b]), converged, 0.0, msg[b], int(self.queried[k]))
+
+        for it in range(1, int(params.icp_iterations) + 1):
+            ok = np.isfinite(self.d)
+            few = ok.sum(1) < 3
+            if few.any():
+                for k in np.nonzero(few)[0]:
+                    msg[self.ids[k]] = "fewer than 3 target points within the ICP distance"
+                    finish(k, False)
+                self._keep(~few)
+                if len(self.ids) == 0:
+                    break
+                ok = ok[~few]
+            w = ok.astype(np.float64)[..., None]
+            dst = self.Y * w
+            if plane:
+                nrm = np.empty_like(self.X)
+                for g, rows in self.rows:
+                    nrm[rows] = self.models[g][0].normals[self.j[rows]]
+                dR, dt = _point_to_plane_steps(self.X, dst, nrm * w, w)
+            else:
+                dR, dt = _kabsch_steps(self.X, dst, w)
+            self.R = dR @ self.R
+            self.t = np.einsum("bij,bj->bi", dR, self.t) + dt
+            fit, rmse = self.fit, self.rmse
+            X_old = self.X
+            self._transform()
+            if reuse:
+                self.acc += np.sqrt(((self.X - X_old) ** 2).sum(2))
+                sel = (self.acc >= self.margin) & self.valid
+            else:
+                sel = self.valid
+            if sel.any():
+                self._query(sel)
+                self.queried += sel.sum(1)
+            self._match()
+            done = ((np.abs(self.fit - fit) <= params.icp_relative_fitness * np.maximum(fit, 1e-12))
+                    & (np.abs(self.rmse - rmse) <= np.maximum(params.icp_relative_rmse * rmse, self.floor)))
+            stop = np.zeros(len(self.ids), dtype=bool)
+            for k, b in enumerate(self.ids):
+                iters[b] = it
+                fb, rb = float(self.fit[k]), float(self.rmse[k])
+                poses[b].append((fb, rb, self.R[k].copy(), self.t[k].copy()))
+                n = self.ns[k]
+                key = np.where(np.isfinite(self.d[k, :n]), self.j[k, :n], -1).tobytes()
+                if key == last_key[b]:  # same matches as the previous iteration: no cycle
+                    seen[b][key] = it
+                    first = it
+                else:
+                    first = seen[b].setdefault(key, it)
+                last_key[b] = key
+                stop[k] = bool(done[k])
+                if not stop[k] and first < it:
+                    # the matches cycle (period it - first; typical of point-to-plane): keep the best pose of the cycle
+                    stop[k], msg[b] = True, f"stopped on a {it - first}-cycle of the matches"
+                    fb, rb, Rb, tb = max(poses[b][first + 1:], key=lambda q: (q[0], -q[1]))
+                    self.R[k], self.t[k], self.fit[k], self.rmse[k] = Rb, tb, fb, rb
+                if stop[k]:
+                    finish(k, True)
+            if stop.any():
+                self._keep(~stop)
+                if len(self.ids) == 0:
+                    break
+        for k in range(len(self.ids)):  # iteration limit
+            finish(k, False)
+        return res
 
 
 def _kabsch_steps(src: np.ndarray, dst: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -261,103 +361,5 @@ def _point_to_plane_steps(src: np.ndarray, dst: np.ndarray, nrm: np.ndarray, w: 
     dR[ang <= 1e-15] = np.eye(3)
     # rotate about the centroid: src' = dR (src - c) + c + tau
     return dR, c + tau - np.einsum("bij,bj->bi", dR, c)
-
-
-class _BatchNeighbours:
-    """Exact nearest model point of every (moving) target point of many problems, re-queried only where it may
-    have changed; one KD query per (model, distance) group and iteration.
-
-    With ``reuse``, each KD query asks for the 2 nearest points within ``2 * dmax``; a point keeps its nearest
-    neighbour ``j`` as long as its accumulated displacement stays below the margin ``(d2 - d1) / 2`` (triangle
-    inequality: no other model point can have become closer; ``d2 = 2 dmax`` when the query found no second
-    point), and a point with no model point within ``2 dmax`` stays unmatched until it has moved by ``dmax``.
-    Distances of kept matches are recomputed exactly, so the matches are those of a full query (ties aside),
-    at a fraction of the cost once ICP moves by less than the sample spacing. Without ``reuse``: one full
-    query (k=1, within dmax) per iteration.
-    """
-
-    def __init__(self, jobs, groups: dict, dmax: np.ndarray, workers: int, reuse: bool, valid: np.ndarray):
-        self.jobs, self.dmax, self.workers, self.reuse, self.valid = jobs, dmax, workers, reuse, valid
-        B, Nm = valid.shape
-        self.group_of = np.zeros(B, dtype=int)
-        self.groups = []
-        for g, (key, members) in enumerate(groups.items()):
-            self.groups.append((jobs[members[0]].model, float(key[1])))
-            self.group_of[members] = g
-        self.j = np.full((B, Nm), -1, dtype=np.int64)
-        self.margin = np.zeros((B, Nm))
-        self.acc = np.zeros((B, Nm))
-        self.queried = np.zeros(B, dtype=np.int64)
-        self.X = None
-
-    def start(self, X: np.ndarray) -> None:
-        self.X = X.copy()
-        self._query(self.valid.copy())
-
-    def _query(self, sel: np.ndarray) -> None:
-        """Query the points of the (B, Nm) mask ``sel``, one KD call per group."""
-        self.queried += sel.sum(1)
-        one = len(self.groups) == 1
-        for g, (model, dm) in enumerate(self.groups):
-            bi, ni = np.nonzero(sel if one else sel & (self.group_of == g)[:, None])
-            if len(bi) == 0:
-                continue
-            pts = self.X[bi, ni]
-            if not self.reuse:
-                d, j = model.tree.query(pts, k=1, distance_upper_bound=dm, workers=self.workers)
-                self.j[bi, ni] = np.where(np.isfinite(d), j, -1)
-                continue
-            ub = 2.0 * dm
-            d, j = model.tree.query(pts, k=2, distance_upper_bound=ub, workers=self.workers)
-            d1, d2 = d[:, 0], d[:, 1]
-            found = np.isfinite(d1)
-            self.j[bi, ni] = np.where(found, j[:, 0], -1)
-            with np.errstate(invalid="ignore"):
-                mg = np.where(np.isfinite(d2), 0.5 * (d2 - d1), 0.5 * (ub - d1))
-            self.margin[bi, ni] = np.where(found, mg, dm)
-            self.acc[bi, ni] = 0.0
-
-    def move(self, X: np.ndarray, idx: np.ndarray) -> None:
-        """The problems ``idx`` moved to ``X[idx]``."""
-        sel = np.zeros(self.valid.shape, dtype=bool)
-        if not self.reuse:
-            self.X[idx] = X[idx]
-            sel[idx] = self.valid[idx]
-            self._query(sel)
-            return
-        self.acc[idx] += np.sqrt(((X[idx] - self.X[idx]) ** 2).sum(2))
-        self.X[idx] = X[idx]
-        sel[idx] = (self.acc[idx] >= self.margin[idx]) & self.valid[idx]
-        if sel.any():
-            self._query(sel)
-
-    def _members(self, idx: np.ndarray):
-        """(group, positions k in idx, problems idx[k]) for each group with problems in ``idx``."""
-        if len(self.groups) == 1:
-            yield 0, slice(None), idx
-            return
-        g_of = self.group_of[idx]
-        for g in np.unique(g_of):
-            k = np.nonzero(g_of == g)[0]
-            yield g, k, idx[k]
-
-    def gather(self, idx: np.ndarray, what: str) -> np.ndarray:
-        """Model ``points`` or ``normals`` at the current match of every point of the problems idx,
-        (len(idx), Nm, 3); rows without a match (j = -1) read the last model point (mask them)."""
-        out = np.empty((len(idx), self.j.shape[1], 3))
-        for g, k, b in self._members(idx):
-            model = self.groups[g][0]
-            out[k] = getattr(model, what)[self.j[b]]
-        return out
-
-    def matches(self, idx: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """(dist, idx) for the problems ``idx`` (all: None), each (len(idx), Nm): exact distance to the nearest
-        model point, inf where it is >= dmax, unmatched or padding."""
-        idx = np.arange(len(self.j)) if idx is None else idx
-        j = self.j[idx]
-        diff = self.X[idx] - self.gather(idx, "points")
-        d = np.sqrt(np.einsum("bij,bij->bi", diff, diff))
-        d[(d >= self.dmax[idx][:, None]) | (j < 0) | ~self.valid[idx]] = np.inf
-        return d, j
 
 
