@@ -145,10 +145,11 @@ class PoseEstimator:
     rendered model against the observed depth, ties broken by fitness; beyond the paper).
     points: target and query points N per flow sample (None: the N the checkpoint was trained with). Fewer
     points make every flow step cheaper (attention ~N^2, the rest ~N); the packaged checkpoint (trained with
-    N = 256) keeps most of its accuracy at 128 (README, "Several hypotheses per object"), not at 64.
+    N = 256) keeps its synthetic AR at 128-192 but loses the real LM-O pose for most seeds (README, "Several
+    hypotheses per object").
     draws: ``"shared"`` (one subsample of T and Q per object, its conditioning shared by the H hypotheses) or
-    ``"per-hypothesis"`` (each hypothesis draws its own subsample: more varied hypotheses, one encoder pass per
-    hypothesis).
+    ``"per-hypothesis"`` (each hypothesis draws its own subsample, one encoder pass per hypothesis; measured:
+    no AR gain at 1.8x the cost).
     cache_dir: where per-object query features are cached (default: ``RUN/features`` when writable, else
     ``~/.cache/flose/features``). threads: torch CPU threads (None: leave torch's setting).
     """
@@ -311,11 +312,13 @@ class PoseEstimator:
                 t_hat = self.flow_samples(batch, cond, samples, [requests[i] for i in valid for _ in range(H)])
                 times["flow"] = time.perf_counter() - tf
             ts = time.perf_counter()
-            items, diams = [], []
+            items, diams, T_mm = [], [], {}
             for j, i in enumerate(valid):
                 for h in range(H):
                     s = samples[j * H + h]
-                    items.append((s.norm.target_to_mm(s.t), s.norm.query_to_mm(t_hat[j * H + h]), states[i].index))
+                    if id(s) not in T_mm:  # shared draws: one T per object
+                        T_mm[id(s)] = s.norm.target_to_mm(s.t)
+                    items.append((T_mm[id(s)], s.norm.query_to_mm(t_hat[j * H + h]), states[i].index))
                     diams.append(requests[i].diameter)
             sols = solve_pose_batch(items, self.solver, params=self.params, diameters=diams)
             times["solver"] = time.perf_counter() - ts
