@@ -129,17 +129,23 @@ def icp_batch(jobs: list[IcpJob], params: SolverParams = SolverParams()) -> list
     return out
 
 
+#: model points returned per KD query when neighbours are reused (see :class:`_Batch`)
+CANDIDATES = 4
+
+
 class _Batch:
     """The running ICP problems of :func:`icp_batch`, stacked: row k of every array is problem ``ids[k]``.
 
     Nearest neighbours: exact nearest model point of every (moving) target point, re-queried only where it may
-    have changed. With ``icp_reuse_neighbours``, each KD query asks for the 2 nearest points within ``2 dmax``;
-    a point keeps its nearest neighbour ``j`` as long as its accumulated displacement stays below the margin
-    ``(d2 - d1) / 2`` (triangle inequality: no other model point can have become closer; ``d2 = 2 dmax`` when
-    the query found no second point), and a point with no model point within ``2 dmax`` stays unmatched until
-    it has moved by ``dmax``. Distances of kept matches are recomputed exactly, so the matches are those of a
-    full query (ties aside). Without reuse: one full query (k=1, within dmax) per iteration. Queries of the
-    problems that share a model (and distance) are one KD call.
+    have changed. With ``icp_reuse_neighbours``, a KD query returns the ``CANDIDATES`` nearest model points
+    within ``2 dmax`` of the point's position x0 and the distance ``b`` of the farthest of them (``2 dmax`` when
+    fewer were found). Once the point has moved by ``delta`` from x0, every other model point is at least
+    ``b - delta`` away (triangle inequality), so the nearest candidate is the exact nearest neighbour whenever
+    its distance is ``<= b - delta`` (and "no model point within dmax" is exact when the nearest candidate is
+    ``>= dmax`` and ``b - delta >= dmax``); only the points where neither holds are queried again. Distances are
+    recomputed from the model points every iteration, so the matches are those of a full query (ties aside).
+    Without reuse: one full query (k=1, within dmax) per iteration. Queries of the problems that share a model
+    (and distance) are one KD call.
     """
 
     def __init__(self, jobs, Ps, R0, t0, params: SolverParams):
@@ -168,7 +174,9 @@ class _Batch:
         self.gid = np.array(gid)
         self.ids = np.arange(B)
         self.j = np.full((B, Nm), -1, dtype=np.int64)
-        self.margin = np.zeros((B, Nm))
+        kc = CANDIDATES if params.icp_reuse_neighbours else 1
+        self.cand = np.full((B, Nm, kc), -1, dtype=np.int64)
+        self.bound = np.zeros((B, Nm))
         self.acc = np.zeros((B, Nm))
         self.queried = np.zeros(B, dtype=np.int64)
         self._rows()
@@ -181,34 +189,55 @@ class _Batch:
 
     def _keep(self, keep: np.ndarray) -> None:
         """Drop the rows of the problems that stopped."""
-        for name in ("ns", "P", "valid", "R", "t", "dmax", "floor", "gid", "ids", "j", "margin", "acc", "X", "d",
+        for name in ("ns", "P", "valid", "R", "t", "dmax", "floor", "gid", "ids", "j", "cand", "bound", "acc", "X", "d",
                      "Y", "fit", "rmse", "queried"):
             setattr(self, name, getattr(self, name)[keep])
         self._rows()
 
     def _query(self, sel: np.ndarray) -> None:
+        """KD queries of the points in the (B, Nm) mask ``sel``: their match ``j`` (and, with reuse, their
+        candidates and bound), one call per model group."""
+        reuse = self.params.icp_reuse_neighbours
         for g, rows in self.rows:
             model, dm = self.models[g]
-            m = sel[rows]
-            bi, ni = np.nonzero(m)
+            bi, ni = np.nonzero(sel[rows])
             if len(bi) == 0:
                 continue
             if not isinstance(rows, slice):
                 bi = rows[bi]
             pts = self.X[bi, ni]
-            if not self.params.icp_reuse_neighbours:
+            if not reuse:
                 d, jj = model.tree.query(pts, k=1, distance_upper_bound=dm, workers=self.params.icp_workers)
                 self.j[bi, ni] = np.where(np.isfinite(d), jj, -1)
                 continue
             ub = 2.0 * dm
-            d, jj = model.tree.query(pts, k=2, distance_upper_bound=ub, workers=self.params.icp_workers)
-            d1, d2 = d[:, 0], d[:, 1]
-            found = np.isfinite(d1)
-            self.j[bi, ni] = np.where(found, jj[:, 0], -1)
-            with np.errstate(invalid="ignore"):
-                mg = np.where(np.isfinite(d2), 0.5 * (d2 - d1), 0.5 * (ub - d1))
-            self.margin[bi, ni] = np.where(found, mg, dm)
+            d, jj = model.tree.query(pts, k=CANDIDATES, distance_upper_bound=ub, workers=self.params.icp_workers)
+            found = np.isfinite(d)
+            self.cand[bi, ni] = np.where(found, jj, -1)
+            self.bound[bi, ni] = np.where(found[:, -1], d[:, -1], ub)
             self.acc[bi, ni] = 0.0
+            self.j[bi, ni] = np.where(found[:, 0], jj[:, 0], -1)
+
+    def _from_candidates(self) -> np.ndarray:
+        """Set ``j`` to the nearest candidate wherever that is provably the nearest model point; returns the
+        (B, Nm) mask of the points that need a new KD query."""
+        C = self.cand
+        Yc = np.empty(C.shape + (3,))
+        for g, rows in self.rows:
+            Yc[rows] = self.models[g][0].points[C[rows]]  # -1 reads the last point: masked below
+        diff = Yc - self.X[:, :, None, :]
+        dc2 = np.einsum("bnki,bnki->bnk", diff, diff)
+        dc2[C < 0] = np.inf
+        B, N, k = C.shape
+        flat = np.arange(B * N)
+        a = dc2.reshape(-1, k).argmin(1)
+        m = np.sqrt(dc2.reshape(-1, k)[flat, a]).reshape(B, N)
+        jn = C.reshape(-1, k)[flat, a].reshape(B, N)
+        slack = self.bound - self.acc
+        dm = self.dmax[:, None]
+        exact = (m <= slack) | ((m >= dm) & (slack >= dm))
+        self.j = np.where(exact, jn, self.j)  # jn = -1 where no candidate exists
+        return ~exact & self.valid
 
     def _match(self) -> None:
         """Y: the matched model point of every target point (rows without a match read some model point);
@@ -281,7 +310,7 @@ class _Batch:
             self._transform()
             if reuse:
                 self.acc += np.sqrt(((self.X - X_old) ** 2).sum(2))
-                sel = (self.acc >= self.margin) & self.valid
+                sel = self._from_candidates()
             else:
                 sel = self.valid
             if sel.any():
