@@ -98,6 +98,6 @@ def run_demo(out: Path, seed: int = 0, scenes: int = 3, images_per_scene: int = 
     write_json(out / "demo_report.json", report)
     c.print(f"demo total {total:.1f} s; overlays in {out}/overlays_*/, report {out / 'demo_report.json'}")
     if hypotheses == 1:
-        c.print("more accurate with this checkpoint (synthetic AR 0.21 -> 0.65 at ~1.6x the time; README, 'Several "
-                "hypotheses per object'): flose demo --steps 2 --hypotheses 16 --select depth --points 128")
+        c.print("more accurate with this checkpoint (synthetic AR 0.21 -> 0.66 and the real LM-O can posed right, at "
+                "~3.6x the time; README, 'Several hypotheses per object'): flose demo --steps 2 --hypotheses 16 --select depth")
     return report
