@@ -16,9 +16,13 @@ Why (``benchmarks/bench_registration.py``, 2 CPU cores under a load average of ~
   paper's Fig. 5 error profile), about 100x. Early stop at 0.999 (``confidence=0.999``) saves 1-3 ms at high
   inlier ratios and costs a few at 80 % outliers, so the default keeps the paper's fixed 1000 samples (a cost
   that does not depend on the inlier ratio).
-* ICP: ours and Open3D's reach the same poses (same matches, same criteria) at the same cost from a RANSAC
-  start (11 ms, 14 point-to-point iterations); ours also stops on match cycles, where Open3D's point-to-plane
-  ICP runs to its 3000-iteration limit (p90 1.8 s). Point-to-plane is faster (4 iterations, 5 ms) and more
+* ICP: ours and Open3D's reach the same poses (same matches, same criteria). One problem alone from a RANSAC
+  start (N = 1024, 14 point-to-point iterations; idle machine, ``--skip ransac,scaling,batched,fpfh,pipeline``):
+  ours 13.3 ms (10.6 ms before ICP became batched: the batch set-up and the 4-candidate neighbour test cost more
+  than they save over few iterations), Open3D 7.1 ms wall / 11.8 ms CPU (2 threads); from GT + 5-10 deg
+  (52 iterations): 61 vs 21 ms wall (38 CPU). The pipeline batches ICP, where ours wins (next item). Ours also
+  stops on match cycles, where Open3D's point-to-plane
+  ICP runs to its 3000-iteration limit (p90 0.9-1.8 s). Point-to-plane is faster (4 iterations, 5 ms) and more
   accurate on asymmetric shapes but slides along the symmetry of shape-symmetric objects (84 % vs 100 % success
   over the 7 built-in objects), so the default is point-to-point (``SolverParams(icp_mode="point_to_plane")``
   opts in).
@@ -30,8 +34,9 @@ Why (``benchmarks/bench_registration.py``, 2 CPU cores under a load average of ~
 * Several hypotheses per object (``PoseEstimator(hypotheses=H, select=...)``): one is kept by ICP fitness (the
   paper's criterion) or by :func:`flose.registration.verify.depth_consistency` (the model rendered at each pose
   against the observed depth; ``benchmarks/bench_hypotheses.py``).
-* Whole solver stage (RANSAC + refit + ICP + evaluation): 19-31 ms wall median (19-22 ms CPU) per object, vs
-  0.84-1.1 s with Open3D's RANSAC (1000 iterations) + ICP, and 19-938 ms with Open3D's early stop.
+* Whole solver stage (RANSAC + refit + ICP + evaluation, one problem, N = 1024): 20-24 ms wall median per
+  object, vs 0.29-0.36 s with Open3D's RANSAC (1000 iterations) + ICP, and 12-290 ms with Open3D's early stop
+  (load average 1.2-1.8).
 """
 
 from flose.registration.batched_ransac import RansacOutput, kabsch_batched, kabsch_triplets, ransac, ransac_batch
