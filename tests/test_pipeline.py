@@ -225,27 +225,36 @@ def test_hypotheses_share_the_condition_and_depth_selection_rejects_flips(setup)
         PoseEstimator(run, select="best")
 
 
-def test_points_per_flow_sample_can_be_lowered(setup):
-    """--points N: the flow and the solver see N target points (fewer than the checkpoint's N = faster), and the
-    oracle pipeline stays accurate; nonsense values are refused clearly."""
-    from flose.eval.metrics import mssd
-    from flose.geometry.symmetry import symmetry_transformations
-
-    data, run = setup
+def _largest_request(data):
+    """(dataset, GT lookup, PoseRequest of the most visible object of the first test image)."""
     ds = BopDataset(data)
-    gt = _gt(ds)
     fr = ds.frame("test", ds.scene_ids("test")[0], 0, masks="mask_visib")
     g = max(fr.gts, key=lambda g: fr.masks_visib[g.gt_id].sum())
     req = PoseRequest(fr.depth, fr.camera, ds.model(g.obj_id), ds.models_info[g.obj_id].diameter, rgb=fr.rgb,
                       mask=fr.masks_visib[g.gt_id], key=(fr.scene_id, fr.im_id, g.obj_id, g.gt_id))
+    return ds, _gt(ds), req
+
+
+def _mssd_over_diameter(ds, gt, req, est) -> float:
+    from flose.eval.metrics import mssd
+    from flose.geometry.symmetry import symmetry_transformations
+
+    R, t = gt[req.key]
+    Rs, ts = symmetry_transformations(ds.models_info[int(req.model.obj_id)].symmetries)
+    return float(mssd(est.R, est.t, R, t, req.model.vertices, Rs, ts) / req.diameter)
+
+
+def test_points_per_flow_sample_can_be_lowered(setup):
+    """--points N: the flow and the solver see N target points (fewer than the checkpoint's N = faster), and the
+    oracle pipeline stays accurate; nonsense values are refused clearly."""
+    data, run = setup
+    ds, gt, req = _largest_request(data)
     default = PoseEstimator(run, steps=1)
     est = OracleFlowEstimator(run, steps=1, gt=gt, points=default.cfg.n_points // 2)
     assert est.n_points == default.cfg.n_points // 2 and default.n_points == default.cfg.n_points
     (e,) = est.estimate([req])
     assert e.T_mm.shape == (default.cfg.n_points // 2, 3) and e.T_hat_mm.shape == e.T_mm.shape
-    R, t = gt[req.key]
-    Rs, ts = symmetry_transformations(ds.models_info[g.obj_id].symmetries)
-    assert e.ok and mssd(e.R, e.t, R, t, req.model.vertices, Rs, ts) / req.diameter < 0.05
+    assert e.ok and _mssd_over_diameter(ds, gt, req, e) < 0.05
     for bad in (0, 8):
         with pytest.raises(FloseInputError, match="points per flow sample"):
             PoseEstimator(run, points=bad)
@@ -254,16 +263,8 @@ def test_points_per_flow_sample_can_be_lowered(setup):
 def test_per_hypothesis_draws_condition_each_sample(setup):
     """draws='per-hypothesis': every hypothesis gets its own subsample of T and Q (one conditioning per sample);
     the oracle pipeline stays accurate and a bad value is refused."""
-    from flose.eval.metrics import mssd
-    from flose.geometry.symmetry import symmetry_transformations
-
     data, run = setup
-    ds = BopDataset(data)
-    gt = _gt(ds)
-    fr = ds.frame("test", ds.scene_ids("test")[0], 0, masks="mask_visib")
-    g = max(fr.gts, key=lambda g: fr.masks_visib[g.gt_id].sum())
-    req = PoseRequest(fr.depth, fr.camera, ds.model(g.obj_id), ds.models_info[g.obj_id].diameter, rgb=fr.rgb,
-                      mask=fr.masks_visib[g.gt_id], key=(fr.scene_id, fr.im_id, g.obj_id, g.gt_id))
+    ds, gt, req = _largest_request(data)
     est = OracleFlowEstimator(run, steps=1, gt=gt, hypotheses=3, select="depth", draws="per-hypothesis")
     seen = []
     orig_cond, orig_flow = est.model.condition, est.flow_samples
@@ -272,8 +273,6 @@ def test_per_hypothesis_draws_condition_each_sample(setup):
     est.flow_samples = lambda b, c, samples, reqs: drawn.extend(s.t for s in samples) or orig_flow(b, c, samples, reqs)
     (e,) = est.estimate([req])
     assert seen == [3] and len(drawn) == 3 and not np.allclose(drawn[0], drawn[1])  # three different subsamples
-    R, t = gt[req.key]
-    Rs, ts = symmetry_transformations(ds.models_info[g.obj_id].symmetries)
-    assert e.ok and mssd(e.R, e.t, R, t, req.model.vertices, Rs, ts) / req.diameter < 0.05
+    assert e.ok and _mssd_over_diameter(ds, gt, req, e) < 0.05
     with pytest.raises(FloseInputError, match="point draws"):
         PoseEstimator(run, draws="random")
