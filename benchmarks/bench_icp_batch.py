@@ -7,7 +7,8 @@ observed points T, different starting poses) against its own model. Problems her
 600-900 mm (N visible points with 0.5 mm noise, ``flose.registration.synthetic.make_problem``), H starts each
 rotated by 3-40 deg about the object's centre and shifted by up to 20 mm from the true pose (the spread of the
 RANSAC poses of a weak flow). Reported: milliseconds per problem (best of 3 repeats) one at a time and batched,
-their ratio, mean ICP iterations, and the largest difference between the two results (they must agree).
+their ratio, mean ICP iterations, target points KD-queried per iteration (the rest reuse their candidates), and
+the largest difference between the two results (they must agree).
 """
 
 from __future__ import annotations
@@ -58,11 +59,13 @@ def main() -> None:
         diff = max(float(np.abs(x.R - y.R).max() + np.abs(x.t - y.t).max()) for x, y in zip(r1, rb))
         row = {"problems": len(jobs), "ms_per_problem_one_at_a_time": 1000 * min(one) / len(jobs),
                "ms_per_problem_batched": 1000 * min(bat) / len(jobs), "speedup": min(one) / min(bat),
-               "mean_iterations": float(np.mean([x.iterations for x in rb])), "max_pose_difference": diff}
+               "mean_iterations": float(np.mean([x.iterations for x in rb])), "max_pose_difference": diff,
+               "kd_queried_points_per_iteration": float(sum(x.queried for x in rb) / max(1, sum(x.iterations + 1 for x in rb)))}
         report["rows"][f"H={H}"] = row
         print(f"H={H:3d} ({len(jobs)} problems): one at a time {row['ms_per_problem_one_at_a_time']:.1f} ms, batched "
               f"{row['ms_per_problem_batched']:.1f} ms per problem (x{row['speedup']:.2f}), "
-              f"{row['mean_iterations']:.0f} iterations, max difference {diff:.1e}", flush=True)
+              f"{row['mean_iterations']:.0f} iterations, {row['kd_queried_points_per_iteration']:.0f} of {a.n} points "
+              f"KD-queried per iteration, max difference {diff:.1e}", flush=True)
     if a.out:
         with open(a.out, "w") as f:
             json.dump(report, f, indent=2)

@@ -27,8 +27,8 @@ Why (``benchmarks/bench_registration.py``, 2 CPU cores under a load average of ~
   over the 7 built-in objects), so the default is point-to-point (``SolverParams(icp_mode="point_to_plane")``
   opts in).
 * Batched ICP (:func:`icp_batch`, what :func:`solve_pose_batch` and the pipeline use): the ICP problems of an
-  image (every hypothesis of every object) run together, each with its own stopping rule; per problem 1.37x
-  faster than one at a time with 4 objects x 1 hypothesis, 2.5-2.7x with 16-64 hypotheses, identical poses
+  image (every hypothesis of every object) run together, each with its own stopping rule; per problem 1.38x
+  faster than one at a time with 4 objects x 1 hypothesis, 2.6-2.7x with 16-64 hypotheses, identical poses
   (``benchmarks/bench_icp_batch.py``, N = 256, results in ``benchmarks/results_bench_icp_batch.json``). In
   ``flose predict`` at the paper's setting the solver stage takes 49 ms per object (57 ms before).
 * Several hypotheses per object (``PoseEstimator(hypotheses=H, select=...)``): one is kept by ICP fitness (the

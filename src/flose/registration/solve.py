@@ -340,19 +340,19 @@ def solve_pose_batch(items: Sequence, method: str = DEFAULT_METHOD, *, params: S
     inits = [_fail_stage(pb, why) if why else next(solved) for pb, why in zip(pbs, reasons)]
     shared = (t_prep + time.perf_counter() - t_init) / max(1, len(pbs))
     refs: list[Stage | None] = [None] * len(pbs)
-    if ref_name in _BATCH_REFINERS:
+    todo = [k for k, init in enumerate(inits) if init.ok] if ref_name else []
+    if todo:
         t_ref = time.perf_counter()
-        todo = [k for k, init in enumerate(inits) if init.ok]
-        for k, st in zip(todo, _BATCH_REFINERS[ref_name]([pbs[k] for k in todo], [inits[k] for k in todo])):
+        if ref_name in _BATCH_REFINERS:
+            stages = _BATCH_REFINERS[ref_name]([pbs[k] for k in todo], [inits[k] for k in todo])
+        else:
+            stages = [_REFINERS[ref_name](pbs[k], inits[k].R, inits[k].t) for k in todo]
+        for k, st in zip(todo, stages):
             refs[k] = st
-        shared += (time.perf_counter() - t_ref) / max(1, len(pbs))
+        shared += (time.perf_counter() - t_ref) / len(pbs)
     out = []
-    for k, (pb, init) in enumerate(zip(pbs, inits)):
-        t0 = time.perf_counter()
-        ref = refs[k]
-        if ref is None and ref_name and init.ok and ref_name not in _BATCH_REFINERS:
-            ref = _REFINERS[ref_name](pb, init.R, init.t)
-        res = _finish(pb, method, init, ref, t0, shared)
+    for pb, init, ref in zip(pbs, inits, refs):
+        res = _finish(pb, method, init, ref, time.perf_counter(), shared)
         res.info["batch_size"] = len(pbs)
         out.append(res)
     return out
