@@ -8,7 +8,9 @@ real LM-O / TYO-L images (GT visible masks). For each K in ``--steps`` and H in 
 ``best-of-H``: the hypothesis closest to the ground truth by MSSD (how much a better verifier could gain; not an
 exact AR ceiling, since AR also scores VSD and MSPD).
 ``--seed-sweep N``: on the real images (one object each), the largest K, H again with seeds 0..N-1 (MSSD /
-diameter per seed). Results: ``OUT/bench_hypotheses_SETS.json`` and ``.png``.
+diameter per seed). ``--refine R[,R2]`` (``--flips 0,1``): the R best hypotheses (and their 180-degree turns)
+refined on the dense target cloud and chosen again (``PoseEstimator(refine=R, flips=...)``). Results:
+``OUT/bench_hypotheses_SETS.json`` and ``.png``.
 """
 
 from __future__ import annotations
@@ -51,23 +53,27 @@ def run(name, ds_root, a, out, report):
     res = {}
     for K in [int(k) for k in a.steps.split(",")]:
         for H in [int(h) for h in a.hypotheses.split(",")]:
-            for sel in (("fitness",) if H == 1 else a.selects.split(",")):
-                if sel == "best-of-H":
-                    syms = {o: symmetry_transformations(ds.models_info[o].symmetries) for o in ds.models_info}
-                    est = BestOfH(a.checkpoint, steps=K, hypotheses=H, threads=a.threads, points=a.points, draws=a.draws, gt=gt, syms=syms)
-                else:
-                    est = PoseEstimator(a.checkpoint, steps=K, hypotheses=H, select=sel, threads=a.threads, points=a.points, draws=a.draws)
-                t0 = time.perf_counter()
-                items = collect(est, ds, max_images=a.max_images)
-                wall = time.perf_counter() - t0
-                key = (f"K={K} H={H} " + (f"N={a.points} " if a.points else "")
-                       + ("per-hypothesis-draws " if a.draws != "shared" else "") + sel)
-                res[key] = {**score(ds_root, [(r.key, e.R, e.t, e.score, dt) for r, e, dt in items], out / f"{name}_{key.replace(' ', '_')}.csv",
-                                  subset=a.max_images is not None),
-                            "seconds_per_object": {k: float(np.mean([e.times.get(k, 0) for _, e, _ in items]))
-                                                   for k in ("encoder", "flow", "solver", "total")},
-                            "wall_seconds": wall, "n_objects": len(items)}
-                print(name, key, res[key], flush=True)
+            for R in [int(x) for x in a.refine.split(",")]:
+                for fl in ([bool(int(x)) for x in a.flips.split(",")] if R else [True]):
+                    for sel in (("fitness",) if H == 1 and not R else a.selects.split(",")):
+                        kw = dict(steps=K, hypotheses=H, threads=a.threads, points=a.points, draws=a.draws, refine=R, flips=fl)
+                        if sel == "best-of-H":
+                            syms = {o: symmetry_transformations(ds.models_info[o].symmetries) for o in ds.models_info}
+                            est = BestOfH(a.checkpoint, **kw, gt=gt, syms=syms)
+                        else:
+                            est = PoseEstimator(a.checkpoint, select=sel, **kw)
+                        t0 = time.perf_counter()
+                        items = collect(est, ds, max_images=a.max_images)
+                        wall = time.perf_counter() - t0
+                        key = (f"K={K} H={H} " + (f"N={a.points} " if a.points else "")
+                               + ("per-hypothesis-draws " if a.draws != "shared" else "")
+                               + (f"refine={R}{'' if fl else ' no-flips'} " if R else "") + sel)
+                        res[key] = {**score(ds_root, [(r.key, e.R, e.t, e.score, dt) for r, e, dt in items],
+                                            out / f"{name}_{key.replace(' ', '_')}.csv", subset=a.max_images is not None),
+                                    "seconds_per_object": {k: float(np.mean([e.times.get(k, 0) for _, e, _ in items]))
+                                                           for k in ("encoder", "flow", "solver", "verify", "total")},
+                                    "wall_seconds": wall, "n_objects": len(items)}
+                        print(name, key, res[key], flush=True)
     report[name] = res
 
 
@@ -75,17 +81,19 @@ def seed_sweep(name, ds_root, a, report):
     """Real images are single objects: repeat K, H = the largest with seeds 0..n-1 and report MSSD / diameter."""
     ds = BopDataset(ds_root)
     gt = gt_lookup(ds)
-    K, H = int(a.steps.split(",")[-1]), int(a.hypotheses.split(",")[-1])
+    K, H, R = int(a.steps.split(",")[-1]), int(a.hypotheses.split(",")[-1]), int(a.refine.split(",")[-1])
+    fl = bool(int(a.flips.split(",")[-1]))
     out = {}
-    for sel in ("fitness", "depth"):
+    for sel in [x for x in a.selects.split(",") if x != "best-of-H"]:
         errs = []
         for seed in range(a.seed_sweep):
-            est = PoseEstimator(a.checkpoint, steps=K, hypotheses=H, select=sel, seed=seed, threads=a.threads, points=a.points, draws=a.draws)
+            est = PoseEstimator(a.checkpoint, steps=K, hypotheses=H, select=sel, seed=seed, threads=a.threads, points=a.points,
+                                draws=a.draws, refine=R, flips=fl)
             for r, e, _ in collect(est, ds):
                 R, t = gt[r.key]
                 Rs, ts = symmetry_transformations(ds.models_info[int(r.model.obj_id)].symmetries)
                 errs.append(float(mssd(e.R, e.t, R, t, r.model.vertices, Rs, ts) / r.diameter))
-        out[f"K={K} H={H} {sel}"] = {"mssd_over_diameter_per_seed": errs}
+        out[f"K={K} H={H} " + (f"refine={R}{'' if fl else ' no-flips'} " if R else "") + sel] = {"mssd_over_diameter_per_seed": errs}
         print(name, "seeds", sel, [round(x, 3) for x in errs], flush=True)
     report.setdefault(name + "_seeds", {}).update(out)
 
@@ -101,13 +109,23 @@ def plot(report: dict, path: Path) -> None:
     for name, res in report.items():
         if not isinstance(res, dict) or name.endswith("_seeds"):
             continue
-        for sel in ("fitness", "depth", "best-of-H"):
-            pts = sorted((int(k.split()[1][2:]), v["seconds_per_object"]["total"], v["bop19_average_recall"])
-                         for k, v in res.items() if k.endswith(sel) or (k.endswith("fitness") and " H=1 " in k))
-            if pts:
-                ax.plot([p[1] for p in pts], [p[2] for p in pts], "o-", label=f"{name} select={sel}")
-                for h, x, y in pts:
-                    ax.annotate(f"H={h}", (x, y), fontsize=7)
+        lines = {}  # one line per setting without H (K, N, refine, selection); one point per H
+        for k, v in res.items():
+            parts = k.split()
+            h = int(parts[1][2:])
+            label = " ".join(p for p in parts if not p.startswith("H="))
+            if h == 1 and label.endswith("fitness") and "refine" not in label:
+                label = label[: -len("fitness")]  # the single sample starts every selection's line
+                for other in {" ".join(p for p in q.split() if not p.startswith("H=")) for q in res}:
+                    if other.startswith(label) and other != label + "fitness":
+                        lines.setdefault(other, []).append((h, v["seconds_per_object"]["total"], v["bop19_average_recall"]))
+                label += "fitness"
+            lines.setdefault(label, []).append((h, v["seconds_per_object"]["total"], v["bop19_average_recall"]))
+        for label, pts in lines.items():
+            pts.sort()
+            ax.plot([p[1] for p in pts], [p[2] for p in pts], "o-", label=f"{name} {label}")
+            for h, x, y in pts:
+                ax.annotate(f"H={h}", (x, y), fontsize=7)
     ax.set_xlabel("seconds per object")
     ax.set_ylabel("BOP AR")
     ax.grid(alpha=0.3)
@@ -128,6 +146,8 @@ def main():
     ap.add_argument("--points", type=int, default=None, help="points per flow sample (default: the checkpoint's N)")
     ap.add_argument("--draws", default="shared", help="shared | per-hypothesis (each hypothesis its own point subsample)")
     ap.add_argument("--selects", default="fitness,depth,best-of-H", help="selections to run for H > 1")
+    ap.add_argument("--refine", default="0", help="comma list: best hypotheses refined on the dense cloud (0 = off)")
+    ap.add_argument("--flips", default="1", help="comma list of 0/1: with --refine, also the 180-degree turns")
     ap.add_argument("--seed-sweep", type=int, default=0, help="real sets: repeat the largest K, H with this many seeds")
     ap.add_argument("--max-images", type=int, default=None, help="first images of each set only (quick runs)")
     ap.add_argument("--sets", default="synthetic,lmo,tyol", help="which test sets to run")

@@ -276,3 +276,57 @@ def test_per_hypothesis_draws_condition_each_sample(setup):
     assert e.ok and _mssd_over_diameter(ds, gt, req, e) < 0.05
     with pytest.raises(FloseInputError, match="point draws"):
         PoseEstimator(run, draws="random")
+
+
+class _TurnedHypotheses(OracleFlowEstimator):
+    """Every flow sample is the ground truth turned 180 deg about the model's longest principal axis: RANSAC then
+    finds a confident, wrong (turned) pose from every hypothesis; only the refinement's turns can undo it."""
+
+    def flow_samples(self, batch, cond, samples, requests):
+        from flose.registration.verify import principal_axes
+
+        x = super().flow_samples(batch, cond, samples, requests)
+        for j, (s, r) in enumerate(zip(samples, requests)):
+            c, V = principal_axes(self.prepare_object(r.model, r.diameter).qs.points)
+            F = 2.0 * np.outer(V[:, 2], V[:, 2]) - np.eye(3)
+            p = s.norm.query_to_mm(x[j])
+            x[j] = s.norm.query((p - c) @ F.T + c)
+        return x
+
+
+def test_refine_with_turns_recovers_a_turned_pose(setup):
+    """refine=R: the best hypotheses and their 180-degree turns are refined on the dense cloud and chosen again
+    by depth; from hypotheses that are all turned the wrong way, only that recovers the pose."""
+    data, run = setup
+    ds, gt, req = _largest_request(data)
+    kw = dict(steps=1, gt=gt, outlier_fraction=0.0, hypotheses=2, select="depth")
+    (plain,) = _TurnedHypotheses(run, **kw).estimate([req])
+    (noflip,) = _TurnedHypotheses(run, refine=2, flips=False, **kw).estimate([req])
+    est = _TurnedHypotheses(run, refine=2, **kw)
+    (e,) = est.estimate([req])
+    assert _mssd_over_diameter(ds, gt, req, plain) > 0.2  # the turned pose is really wrong
+    assert _mssd_over_diameter(ds, gt, req, noflip) > 0.2  # dense ICP alone does not turn it back
+    assert e.ok and _mssd_over_diameter(ds, gt, req, e) < 0.05
+    assert 0.0 <= e.check <= 1.0 and e.score == pytest.approx(e.check)  # select=depth: the score is the depth check
+    assert e.times["verify"] > 0 and e.T_mm.shape == plain.T_mm.shape
+    assert not np.isfinite(PoseEstimator(run, steps=1).estimate([req])[0].check)  # fitness: no depth check
+    with pytest.raises(FloseInputError, match="refine"):
+        PoseEstimator(run, refine=-1)
+
+
+def test_turned_poses_keep_the_centre_and_turn_by_180_degrees():
+    from flose.geometry.rigid import random_rotation, rotation_angle_deg
+    from flose.registration.verify import principal_axes, turned_poses
+
+    rng = np.random.default_rng(0)
+    P = rng.normal(size=(2000, 3)) * [30.0, 10.0, 3.0] + [5.0, -2.0, 1.0]
+    c, V = principal_axes(P)
+    assert np.allclose(c, P.mean(0)) and np.allclose(np.abs(V[:, 2]), [1, 0, 0], atol=0.02)  # longest axis last
+    R, t = random_rotation(rng), np.array([10.0, 20.0, 500.0])
+    for R1, t1 in turned_poses(R, t, c, V):
+        assert np.allclose(R1 @ c + t1, R @ c + t)  # the model centre stays where it was
+        assert rotation_angle_deg(R, R1) == pytest.approx(180.0, abs=1e-4)
+        assert np.linalg.det(R1) == pytest.approx(1.0)
+    R2s = [turned_poses(R1, t1, c, V)[k] for k, (R1, t1) in enumerate(turned_poses(R, t, c, V))]
+    for R2, t2 in R2s:  # turning twice about the same axis is the identity
+        assert np.allclose(R2, R) and np.allclose(t2, t)

@@ -208,6 +208,8 @@ def predict(
     hypotheses: int = typer.Option(1, "--hypotheses", help="flow samples per object (1 = the paper); --select picks one"),
     select: str = typer.Option("fitness", "--select", help="fitness (ICP fitness, the paper's criterion) | depth (rendered model vs observed depth)"),
     points: Optional[int] = typer.Option(None, "--points", help="target/query points per flow sample (default: the checkpoint's N; fewer = faster)"),
+    refine: int = typer.Option(0, "--refine", help="refine the best R hypotheses (and their turns) on the dense cloud, choose again (0 = off, the paper)"),
+    flips: bool = typer.Option(True, "--flips/--no-flips", help="with --refine: also try each refined hypothesis turned 180 deg about the model's axes"),
     resume: bool = typer.Option(True, "--resume/--no-resume", help="skip images already in FILE.csv.partial.jsonl"),
     max_images: Optional[int] = typer.Option(None, "--max-images"),
     overlays: Optional[Path] = typer.Option(None, "--overlays", help="folder for one overlay PNG per image"),
@@ -223,7 +225,7 @@ def predict(
     if (dataset is None) == (input_dir is None):
         raise FloseInputError(None, "pass exactly one of --dataset and --input", "--dataset DIR --out FILE.csv, or --input DIR --out OUT_DIR")
     est = PoseEstimator(checkpoint, steps=steps, solver=solver, hypotheses=hypotheses, select=select, device=device, threads=threads,
-                        allow_unseen=allow_unseen, points=points)
+                        allow_unseen=allow_unseen, points=points, refine=refine, flips=flips)
     c = _console()
     if input_dir is not None:
         e = predict_example(est, input_dir, out)
@@ -264,6 +266,8 @@ def demo(
     hypotheses: int = typer.Option(1, "--hypotheses", help="flow samples per object (1 = the paper)"),
     select: str = typer.Option("fitness", "--select", help="fitness | depth: how one of the hypotheses is kept"),
     points: Optional[int] = typer.Option(None, "--points", help="target/query points per flow sample (default: the checkpoint's N; fewer = faster)"),
+    refine: int = typer.Option(0, "--refine", help="refine the best R hypotheses (and their turns) on the dense cloud, choose again (0 = off)"),
+    flips: bool = typer.Option(True, "--flips/--no-flips", help="with --refine: also try the refined hypotheses turned 180 deg"),
     real: Path = typer.Option(Path("../shared/data/real"), "--real", help="folder with the real lmo/ and tyol/ test sets"),
     threads: Optional[int] = typer.Option(None, "--threads"),
 ):
@@ -272,7 +276,7 @@ def demo(
 
     run_demo(out, seed=seed, scenes=scenes, images_per_scene=images_per_scene, console=_console(),
              checkpoint=checkpoint, steps=steps, real_root=real, threads=threads, hypotheses=hypotheses, select=select,
-             points=points)
+             points=points, refine=refine, flips=flips)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -19,7 +19,7 @@ REAL_SETS = {"lmo": "real LM-O image, object 5 (can)", "tyol": "real TYO-L-like 
 
 
 def _stage_line(m: dict) -> str:
-    keys = ("lift", "appearance", "encoder", "flow", "solver", "total")
+    keys = ("lift", "appearance", "encoder", "flow", "solver", "verify", "total")
     return ", ".join(f"{k} {m.get(k, 0.0):.3f}" for k in keys)
 
 
@@ -54,7 +54,8 @@ def _run_split(c, est, data: Path, out: Path, name: str, overlays: bool = True) 
 
 def run_demo(out: Path, seed: int = 0, scenes: int = 3, images_per_scene: int = 5, console=None,
              checkpoint: Path | None = None, steps: int = 10, real_root: Path | None = Path("../shared/data/real"),
-             threads: int | None = None, hypotheses: int = 1, select: str = "fitness", points: int | None = None) -> dict:
+             threads: int | None = None, hypotheses: int = 1, select: str = "fitness", points: int | None = None,
+             refine: int = 0, flips: bool = True) -> dict:
     from rich.console import Console
 
     from flose.data.synth import generate_dataset
@@ -63,9 +64,11 @@ def run_demo(out: Path, seed: int = 0, scenes: int = 3, images_per_scene: int = 
     c = console or Console()
     out = Path(out)
     t0 = time.perf_counter()
-    est = PoseEstimator(checkpoint, steps=steps, threads=threads, hypotheses=hypotheses, select=select, points=points)
+    est = PoseEstimator(checkpoint, steps=steps, threads=threads, hypotheses=hypotheses, select=select, points=points,
+                        refine=refine, flips=flips)
     c.print(f"checkpoint: {est.run_dir} (K = {steps} Euler steps, N = {est.n_points} points, solver {est.solver}"
-            + (f", {hypotheses} hypotheses per object, select by {select})" if hypotheses > 1 else ")"))
+            + (f", {hypotheses} hypotheses per object, select by {select}" if hypotheses > 1 else "")
+            + (f", best {refine} refined{' with turns' if flips else ''} on the dense cloud" if refine else "") + ")")
     data = out / "synth"
     c.rule("1. synthetic BOP test split (built-in objects)")
     stats = generate_dataset(data, scenes=scenes, images_per_scene=images_per_scene, seed=1000 + seed, splits=("test",),
@@ -92,7 +95,8 @@ def run_demo(out: Path, seed: int = 0, scenes: int = 3, images_per_scene: int = 
     total = time.perf_counter() - t0
     report["total_seconds"] = total
     report["settings"] = {"checkpoint": str(est.run_dir), "steps": steps, "solver": est.solver, "hypotheses": hypotheses,
-                          "select": select, "points": est.n_points, "threads": threads}
+                          "select": select, "points": est.n_points, "refine": refine, "flips": flips,
+                          "threads": threads}
     from flose.data.io import write_json
 
     write_json(out / "demo_report.json", report)

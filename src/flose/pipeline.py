@@ -13,6 +13,9 @@ stage           what happens (times are reported per object under these names)
                 condition (features + positional encoding) is prepared once per object
 ``flow``        K Euler steps from noise (t = 1) to data (t = 0) -> T_hat, T in the model frame
 ``solver``      RANSAC (minimal sets of 3, Kabsch) on (T, T_hat) + ICP of T against the model, then inverted
+``verify``      (several hypotheses, or ``refine`` > 0; beyond the paper) choose one hypothesis per object;
+                with ``refine``: the best ones and their 180-degree turns refined on the dense target cloud
+                and chosen again
 ==============  ============================================================================================
 
 All requests given to one :meth:`PoseEstimator.estimate` call go through the networks as one batch and
@@ -35,9 +38,14 @@ from flose.data.samples import QuerySet, lift_target, make_sample
 from flose.data.types import Camera, ObjectModel
 from flose.errors import FloseInputError
 from flose.registration import solve_pose_batch
-from flose.registration.types import ModelIndex, SolverParams
+from flose.registration.types import ModelIndex, PoseResult, SolverParams
 
-STAGES = ("lift", "appearance", "encoder", "flow", "solver")
+STAGES = ("lift", "appearance", "encoder", "flow", "solver", "verify")
+#: target points (inside the mask) of the dense refinement (``refine``); measured 1024 ~ 2048 in AR
+REFINE_POINTS = 1024
+#: ICP of the dense refinement: point-to-plane converges in ~10-30 iterations from a near pose; the cap stops
+#: the turned poses that lead nowhere (measured: 50 keeps the AR of 3000 at a sixth of the time)
+REFINE_ICP = {"icp_mode": "point_to_plane", "icp_iterations": 50}
 DEFAULT_CHECKPOINT = Path(__file__).parent / "assets" / "default_model"
 
 
@@ -78,7 +86,9 @@ class PoseRequest:
 class PoseEstimate:
     """The typed output: model -> camera pose in mm and what the pipeline saw.
 
-    R (3,3), t (3,) mm; score in [0, 1] (inlier ratio of the final pose x detection score); ok False when no
+    R (3,3), t (3,) mm; score in [0, 1]: the confidence of the selection criterion x the detection score (with
+    ``select="depth"`` the depth consistency of the final pose, ``check``; else the inlier ratio of the final
+    pose against the flow's correspondences); ok False when no
     pose could be computed (``message`` says why; R, t are then a centroid fallback). times: seconds per stage
     (:data:`STAGES`) for this object (batched stages split evenly) and ``total``.
     T_mm (N,3) the target points (camera frame), T_hat_mm (N,3) the flow's estimate of them in the model frame.
@@ -96,12 +106,13 @@ class PoseEstimate:
     T_mm: np.ndarray
     T_hat_mm: np.ndarray
     key: object = None
+    check: float = float("nan")  # depth consistency of the final pose (select="depth"), else nan
 
     def to_json(self) -> dict:
         return {"obj_id": int(self.obj_id), "R": np.asarray(self.R).reshape(9).tolist(),
                 "t": np.asarray(self.t).reshape(3).tolist(), "score": float(self.score), "ok": bool(self.ok),
                 "message": self.message, "inlier_ratio": float(self.inlier_ratio), "fitness": float(self.fitness),
-                "times_s": {k: float(v) for k, v in self.times.items()}, "units": "mm, model->camera, R row-major"}
+                "depth_check": None if not np.isfinite(self.check) else float(self.check), "times_s": {k: float(v) for k, v in self.times.items()}, "units": "mm, model->camera, R row-major"}
 
 
 @dataclass
@@ -111,6 +122,7 @@ class _ObjectState:
     fingerprint: str
     trained: bool
     scene: object = None  # ray-casting scene of the mesh, built on first use (hypothesis verification)
+    axes: tuple | None = None  # (centre (3,), principal axes (3,3)) of the query points, for turned hypotheses
 
 
 def mask_from_box(depth: np.ndarray, box, diameter: float) -> np.ndarray:
@@ -150,6 +162,12 @@ class PoseEstimator:
     draws: ``"shared"`` (one subsample of T and Q per object, its conditioning shared by the H hypotheses) or
     ``"per-hypothesis"`` (each hypothesis draws its own subsample, one encoder pass per hypothesis; measured:
     no AR gain at 1.8x the cost).
+    refine: how many of each object's best hypotheses (by ``select``) are refined by ICP on the dense target
+    cloud (:data:`REFINE_POINTS` mask points, point-to-plane, :data:`REFINE_ICP`) and chosen from again
+    (0: off, the paper). flips: with ``refine``, each refined hypothesis also enters turned by 180 degrees about
+    each principal axis of the model (:func:`flose.registration.verify.turned_poses`), so 4 x ``refine``
+    candidates; meant for ``select="depth"`` (fitness cannot tell a pose from its turn). Beyond the paper;
+    measured in the README ("Dense refinement and turned hypotheses").
     cache_dir: where per-object query features are cached (default: ``RUN/features`` when writable, else
     ``~/.cache/flose/features``). threads: torch CPU threads (None: leave torch's setting).
     """
@@ -157,7 +175,7 @@ class PoseEstimator:
     def __init__(self, checkpoint: str | Path | None = None, steps: int = 10, solver: str = "ransac+icp",
                  params: SolverParams | None = None, hypotheses: int = 1, device: str = "cpu", seed: int = 0,
                  select: str = "fitness", cache_dir: str | Path | None = None, threads: int | None = None, allow_unseen: bool = False,
-                 points: int | None = None, draws: str = "shared"):
+                 points: int | None = None, draws: str = "shared", refine: int = 0, flips: bool = True):
         from flose.features.appearance import PCAProjector
         from flose.train import load_model
 
@@ -190,6 +208,9 @@ class PoseEstimator:
             raise FloseInputError(None, f"unknown point draws {draws!r}", "use draws='shared' or 'per-hypothesis'",
                                   field="draws")
         self.draws = draws
+        if int(refine) < 0:
+            raise FloseInputError(None, f"refine must be >= 0, got {refine}", "pass 0 (off) or e.g. 4", field="refine")
+        self.refine, self.flips = int(refine), bool(flips)
         self.allow_unseen = allow_unseen
         self.backend = None
         self.pca = None
@@ -206,6 +227,7 @@ class PoseEstimator:
         self.trained_fingerprints = {v: int(k) for k, v in info.get("fingerprints", {}).items()}
         self._objects: dict[str, _ObjectState] = {}
         self._fp_by_id: dict[int, tuple] = {}
+        self._observations: dict[int, tuple] = {}
 
     def _default_cache(self) -> Path:
         # a training run caches in RUN/features; the packaged checkpoint (and read-only runs) in the user cache
@@ -259,6 +281,7 @@ class PoseEstimator:
         if not requests:
             return []
         n = len(requests)
+        self._observations = {}  # id(target cloud) -> (cloud, DepthObservation), for this call's depth checks
         times = {k: 0.0 for k in STAGES}
         t0 = time.perf_counter()
         states = [self.prepare_object(r.model, r.diameter) for r in requests]
@@ -322,18 +345,18 @@ class PoseEstimator:
                     diams.append(requests[i].diameter)
             sols = solve_pose_batch(items, self.solver, params=self.params, diameters=diams)
             times["solver"] = time.perf_counter() - ts
+            tv = time.perf_counter()
+            picks = self._verify(valid, requests, clouds, states, sols, H, items)
+            times["verify"] = time.perf_counter() - tv
             for j, i in enumerate(valid):
-                cand = sols[j * H:(j + 1) * H]
-                tv = time.perf_counter()
-                best = self.choose_hypothesis(requests[i], clouds[i], states[i], cand) if H > 1 else 0
-                times["solver"] += time.perf_counter() - tv  # choosing among hypotheses is part of the solver
-                sol = cand[best]
+                sol, h, check = picks[j]
                 R, t = sol.model_to_camera()
+                conf = check if self.select == "depth" and np.isfinite(check) else float(sol.inlier_ratio)
                 results[i] = PoseEstimate(
                     obj_id=int(requests[i].model.obj_id), R=R, t=t,
-                    score=float(sol.inlier_ratio) * float(requests[i].score) if sol.ok else 0.0,
+                    score=conf * float(requests[i].score) if sol.ok else 0.0,
                     ok=bool(sol.ok), message=sol.message, inlier_ratio=float(sol.inlier_ratio), fitness=float(sol.fitness),
-                    times={}, T_mm=items[j * H + best][0], T_hat_mm=items[j * H + best][1], key=requests[i].key)
+                    times={}, T_mm=items[j * H + h][0], T_hat_mm=items[j * H + h][1], key=requests[i].key, check=check)
         per = {k: v / max(1, len(valid)) for k, v in times.items()}
         per["lift"] = times["lift"] / n
         total = time.perf_counter() - t0
@@ -345,23 +368,92 @@ class PoseEstimator:
             results[i].times = {**per, "query_prep": prep / n, "total": total / n}
         return results
 
+    def _verify(self, valid, requests, clouds, states, sols, H, items) -> dict:
+        """One pose per object from its H solver results ``sols[j*H:(j+1)*H]``: ``{j: (PoseResult, hypothesis
+        index it came from, depth check or nan)}``. Without ``refine``: :meth:`choose_hypothesis`. With it: the
+        ``refine`` best (by :meth:`hypothesis_keys`), plus their turns (``flips``), refined by one batched ICP on
+        the dense target cloud of every object, then :meth:`choose_hypothesis` among the refined ones."""
+        from flose.registration.icp_refine import IcpJob, icp_batch
+        from flose.geometry.rigid import invert
+
+        picks, groups, jobs = {}, {}, []
+        for j, i in enumerate(valid):
+            cand = sols[j * H:(j + 1) * H]
+            r, tc, st = requests[i], clouds[i], states[i]
+            if not self.refine:
+                h = self.choose_hypothesis(r, tc, st, cand) if H > 1 else 0
+                picks[j] = (cand[h], h, self._check(r, tc, st, cand[h]) if self.select == "depth" else float("nan"))
+                continue
+            keys = self.hypothesis_keys(r, tc, st, cand)
+            top = [h for h in sorted(range(H), key=lambda h: keys[h], reverse=True)[:self.refine] if cand[h].ok]
+            if not top:  # nothing to refine: the solver's fallback of the first hypothesis
+                picks[j] = (cand[0], 0, float("nan"))
+                continue
+            P = tc.points[tc.inside()] if tc.inside().sum() >= 16 else tc.points
+            if len(P) > REFINE_POINTS:
+                P = P[np.random.default_rng([self.seed, i]).choice(len(P), REFINE_POINTS, replace=False)]
+            if self.flips and st.axes is None:
+                from flose.registration.verify import principal_axes
+
+                st.axes = principal_axes(st.qs.points)
+            groups[j] = []
+            for h in top:
+                R, t = cand[h].model_to_camera()
+                starts = [(R, t)]
+                if self.flips:
+                    from flose.registration.verify import turned_poses
+
+                    starts += turned_poses(R, t, *st.axes)
+                for Rs, ts in starts:
+                    groups[j].append((h, len(jobs)))
+                    jobs.append(IcpJob(P, st.index, *invert(Rs, ts)))
+        outs = icp_batch(jobs, self.params.replace(**REFINE_ICP)) if jobs else []
+        for j, members in groups.items():
+            i = valid[j]
+            r, tc, st = requests[i], clouds[i], states[i]
+            refined = []
+            for h, k in members:
+                src, o = sols[j * H + h], outs[k]
+                T, T_hat = items[j * H + h][0], items[j * H + h][1]
+                res = np.linalg.norm(T @ o.R.T + o.t - T_hat, axis=1) < self.params.ransac_threshold(r.diameter)
+                refined.append(PoseResult(o.R, o.t, float(res.mean()), int(res.sum()), o.fitness, o.rmse,
+                                          iterations={**src.iterations, "refine_icp": o.iterations},
+                                          seconds=src.seconds, method=src.method + "+refine", ok=src.ok,
+                                          message=src.message, inliers=res, info={**src.info, "refined_from": h}))
+            b = self.choose_hypothesis(r, tc, st, refined)
+            picks[j] = (refined[b], members[b][0], self._check(r, tc, st, refined[b]) if self.select == "depth" else float("nan"))
+        return picks
+
+    def _check(self, r: PoseRequest, tc, st: _ObjectState, c) -> float:
+        """Depth consistency (:func:`flose.registration.verify.depth_consistency`) of one solver result."""
+        if not c.ok:
+            return 0.0
+        from flose.registration.verify import DepthObservation, depth_consistency
+
+        if st.scene is None:
+            from flose.geometry.render import ModelScene
+
+            st.scene = ModelScene(r.model)
+        obs = self._observations.get(id(tc))
+        if obs is None or obs[0] is not tc:
+            obs = self._observations[id(tc)] = (tc, DepthObservation.of(r.depth, tc.mask, r.camera.K))
+        return depth_consistency(st.scene, obs[1], *c.model_to_camera(), r.diameter).score
+
+    def hypothesis_keys(self, r: PoseRequest, tc, st: _ObjectState, cand: list) -> list[tuple]:
+        """Sort key per hypothesis (larger = better) under ``self.select``: ``(ok, depth check, fitness)`` or
+        ``(ok, fitness, inlier ratio)``."""
+        if self.select == "depth":
+            return [(c.ok, self._check(r, tc, st, c), c.fitness) for c in cand]
+        return [(c.ok, c.fitness, c.inlier_ratio) for c in cand]
+
     def choose_hypothesis(self, r: PoseRequest, tc, st: _ObjectState, cand: list) -> int:
         """Index of the pose kept among one object's hypotheses ``cand`` (PoseResult list), per ``self.select``.
 
-        The one place a hypothesis is chosen; a diagnostic subclass may override it (e.g. with the ground truth,
-        to measure the best a selector could do)."""
-        if self.select == "depth":
-            from flose.registration.verify import DepthObservation, depth_consistency
-
-            if st.scene is None:
-                from flose.geometry.render import ModelScene
-
-                st.scene = ModelScene(r.model)
-            obs = DepthObservation.of(r.depth, tc.mask, r.camera.K)
-            checks = [depth_consistency(st.scene, obs, *c.model_to_camera(), r.diameter).score if c.ok else 0.0
-                      for c in cand]
-            return max(range(len(cand)), key=lambda h: (cand[h].ok, checks[h], cand[h].fitness))
-        return max(range(len(cand)), key=lambda h: (cand[h].ok, cand[h].fitness, cand[h].inlier_ratio))
+        The one place a hypothesis is chosen (among the solver's results, or the refined ones with ``refine``);
+        a diagnostic subclass may override it (e.g. with the ground truth, to measure the best a selector could
+        do)."""
+        keys = self.hypothesis_keys(r, tc, st, cand)
+        return max(range(len(cand)), key=lambda h: keys[h])
 
     def flow_samples(self, batch: dict, cond, samples: list, requests: list) -> np.ndarray:
         """K-step Euler sampling: ``T_hat`` (B, N, 3) float32 in each sample's normalised query frame.

@@ -114,3 +114,30 @@ def depth_consistency(scene, obs: DepthObservation, R: np.ndarray, t: np.ndarray
         return DepthCheck(0.0, 0.0, violation, len(xs))
     explained = float((seen & hit & (np.abs(d_r - d_o) < tau)).sum()) / n_seen
     return DepthCheck(explained * (1.0 - violation), explained, violation, len(xs))
+
+
+def principal_axes(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Centroid (3,) and principal axes (3, 3) (columns: unit eigenvectors of the covariance, ascending
+    variance) of model points (M, 3), model frame (mm)."""
+    P = np.asarray(points, dtype=np.float64)
+    c = P.mean(axis=0)
+    _, V = np.linalg.eigh(np.cov((P - c).T))
+    return c, V
+
+
+def turned_poses(R: np.ndarray, t: np.ndarray, centre: np.ndarray, axes: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The pose (model -> camera, mm) turned by 180 deg about each principal axis of the model (``axes`` columns,
+    through ``centre``, model frame), the model centre kept in place: three poses.
+
+    These are the confusions a coarse estimate makes most often: a near-symmetric object seen from one side fits
+    its visible surface almost as well turned over (measured: on the real TYO-L basket the flow's hypotheses all
+    lie near such a turn of the right pose). ``x_cam = R1 x + t1`` with ``R1 = R F``, ``F = 2 a a^T - I``.
+    """
+    R = np.asarray(R, dtype=np.float64)
+    t = np.asarray(t, dtype=np.float64).reshape(3)
+    c = np.asarray(centre, dtype=np.float64).reshape(3)
+    out = []
+    for a in np.asarray(axes, dtype=np.float64).T:
+        R1 = R @ (2.0 * np.outer(a, a) - np.eye(3))
+        out.append((R1, t + R @ c - R1 @ c))
+    return out
