@@ -81,19 +81,19 @@ def seed_sweep(name, ds_root, a, report):
     """Real images are single objects: repeat K, H = the largest with seeds 0..n-1 and report MSSD / diameter."""
     ds = BopDataset(ds_root)
     gt = gt_lookup(ds)
-    K, H, R = int(a.steps.split(",")[-1]), int(a.hypotheses.split(",")[-1]), int(a.refine.split(",")[-1])
+    K, H, ref = int(a.steps.split(",")[-1]), int(a.hypotheses.split(",")[-1]), int(a.refine.split(",")[-1])
     fl = bool(int(a.flips.split(",")[-1]))
     out = {}
     for sel in [x for x in a.selects.split(",") if x != "best-of-H"]:
         errs = []
         for seed in range(a.seed_sweep):
             est = PoseEstimator(a.checkpoint, steps=K, hypotheses=H, select=sel, seed=seed, threads=a.threads, points=a.points,
-                                draws=a.draws, refine=R, flips=fl)
+                                draws=a.draws, refine=ref, flips=fl)
             for r, e, _ in collect(est, ds):
                 R, t = gt[r.key]
                 Rs, ts = symmetry_transformations(ds.models_info[int(r.model.obj_id)].symmetries)
                 errs.append(float(mssd(e.R, e.t, R, t, r.model.vertices, Rs, ts) / r.diameter))
-        out[f"K={K} H={H} " + (f"refine={R}{'' if fl else ' no-flips'} " if R else "") + sel] = {"mssd_over_diameter_per_seed": errs}
+        out[f"K={K} H={H} " + (f"refine={ref}{'' if fl else ' no-flips'} " if ref else "") + sel] = {"mssd_over_diameter_per_seed": errs}
         print(name, "seeds", sel, [round(x, 3) for x in errs], flush=True)
     report.setdefault(name + "_seeds", {}).update(out)
 

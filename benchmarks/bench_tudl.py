@@ -8,8 +8,18 @@ and translations (up to one diameter); the solver registers it back onto the mod
 5 deg and 2 % of the diameter of the given alignment, or of its ICP-refined version (point-to-plane ICP from
 the identity; several frog alignments are themselves a few % off, see the pairs' README).
 
-Flose's learned path needs an instance model trained on renders of the object's mesh; the pairs ship no mesh,
-so only the correspondence-free solvers run here (``fpfh+icp``, the classic baseline the issue compares with).
+``--method flose --checkpoint RUN`` runs the Flose pipeline (a geometry-only run, ``flose train --no-appearance``:
+the pairs have no RGB) on a simulated sensor view of each scan: the camera looks at the scan from the side its
+surface faces (the mean outward model normal at the scan points, i.e. where the depth camera stood), at a random
+roll about the viewing axis and a random distance of 600-900 mm (the random rigid motion); the scan points are
+splatted into a depth image of a virtual pinhole camera (f chosen so neighbouring scan points land on
+neighbouring pixels), the mask is the closed footprint of the splats, and outside it the camera sees a background
+plane one object extent behind the centroid (the pairs keep only the object's points; without a background the
+depth check cannot tell a pose from its turn). The mesh that the pipeline samples and
+renders is an Open3D Poisson reconstruction of the 5000 model points (mm). The estimator sees only the
+depth image, the mask and that mesh. The checkpoint was never trained on the dragon or the frog (the pairs are
+test data and ship no mesh to render training views from), so this measures an instance-level model on unseen
+objects, plus the refinement stage (``--refine``) that does not depend on the flow being right.
 """
 
 from __future__ import annotations
@@ -51,6 +61,119 @@ def refined_gt(scan, model, model_n, diameter) -> tuple[np.ndarray, np.ndarray]:
     return r.transformation[:3, :3].copy(), r.transformation[:3, 3].copy()
 
 
+def poisson_mesh(points_mm: np.ndarray, normals: np.ndarray, obj_id: int):
+    """ObjectModel (mm) from oriented points: Open3D screened Poisson (depth 8), low-density fringe removed."""
+    import open3d as o3d
+
+    from flose.data.types import ObjectModel
+
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points_mm))
+    pc.normals = o3d.utility.Vector3dVector(normals)
+    mesh, dens = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(pc, depth=8)
+    dens = np.asarray(dens)
+    mesh.remove_vertices_by_mask(dens < np.quantile(dens, 0.05))
+    mesh.compute_vertex_normals()
+    return ObjectModel(obj_id, np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.triangles, dtype=np.int64),
+                       np.asarray(mesh.vertex_normals, dtype=np.float64))
+
+
+def virtual_view(scan_mm, view_dir, rng, width=640, height=480):
+    """Camera looking at the scan from ``view_dir`` (unit, object -> camera, model frame), random roll, distance
+    600-900 mm. Returns (depth (H, W) float32 mm, mask (H, W) bool, K (3, 3), R_m2c (3, 3), t_m2c (3,) mm)."""
+    from scipy.ndimage import binary_closing, binary_fill_holes
+
+    c = scan_mm.mean(0)
+    dist = rng.uniform(600.0, 900.0)
+    z = -view_dir / np.linalg.norm(view_dir)  # camera z axis points from the camera to the object
+    a = rng.normal(size=3)
+    x = np.cross(z, a)
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    R = np.stack([x, y, z])  # rows: camera axes in the model frame
+    t = -R @ (c - dist * z)
+    p = scan_mm @ R.T + t
+    from scipy.spatial import cKDTree
+
+    u_pts = np.unique(scan_mm, axis=0)
+    spacing = float(np.median(cKDTree(u_pts).query(u_pts, k=2)[0][:, 1]))
+    f = dist / spacing  # one pixel per median point spacing
+    K = np.array([[f, 0, width / 2], [0, f, height / 2], [0, 0, 1.0]])
+    u = np.round(f * p[:, 0] / p[:, 2] + width / 2).astype(int)
+    v = np.round(f * p[:, 1] / p[:, 2] + height / 2).astype(int)
+    ok = (u >= 0) & (u < width) & (v >= 0) & (v < height)
+    depth = np.full((height, width), np.inf, dtype=np.float32)
+    np.minimum.at(depth, (v[ok], u[ok]), p[ok, 2].astype(np.float32))
+    depth[~np.isfinite(depth)] = 0.0
+    mask = binary_fill_holes(binary_closing(depth > 0, iterations=2))
+    # the pairs keep only the object's points; a real depth image also sees what lies behind the object (support,
+    # room), which is what tells a pose from its turn. Background: a fronto-parallel plane one object extent
+    # behind the centroid, seen everywhere outside the mask.
+    extent = float(np.ptp(p, axis=0).max())
+    depth[~mask] = dist + extent
+    return depth, mask, K, R, t
+
+
+def run_flose(a, pairs, rng) -> list[dict]:
+    from scipy.spatial import cKDTree
+
+    from flose.data.types import Camera
+    from flose.pipeline import PoseEstimator, PoseRequest
+
+    from flose.pipeline import OracleFlowEstimator
+
+    kw = dict(steps=a.steps, hypotheses=a.hypotheses, select="depth", threads=1, points=a.points, refine=a.refine,
+              allow_unseen=True)
+    est = OracleFlowEstimator(a.checkpoint, gt={}, **kw) if a.oracle else PoseEstimator(a.checkpoint, **kw)
+    if est.cfg.use_appearance:
+        raise SystemExit(f"{a.checkpoint} uses appearance features; the pairs have no RGB: pass a --no-appearance run")
+    rows = []
+    for k, p in enumerate(pairs):
+        model, model_n = read_ply_points(p / "model_points.ply")
+        scan, _ = read_ply_points(p / "scan_points.ply")
+        model, idx = np.unique(model, axis=0, return_index=True)
+        model_n = model_n[idx]
+        from scipy.spatial import ConvexHull
+        from scipy.spatial.distance import pdist
+
+        diameter = float(pdist(model[ConvexHull(model).vertices]).max())
+        R_ref, t_ref = refined_gt(scan, model, model_n, diameter)
+        mesh = poisson_mesh(model * MM_PER_UNIT, model_n, obj_id=100 + k)
+        _, nn = cKDTree(model).query(scan)
+        view = model_n[nn].mean(0)  # the side the scanned surface faces: where the sensor stood
+        ok_given = ok_ref = 0
+        errs, secs = [], []
+        for _ in range(a.starts):
+            depth, mask, K, Rc, tc = virtual_view(scan * MM_PER_UNIT, view / np.linalg.norm(view), rng)
+            req = PoseRequest(depth, Camera(K, depth.shape[1], depth.shape[0]), mesh, diameter * MM_PER_UNIT, mask=mask,
+                              key=(k, len(secs)))
+            if a.oracle:
+                est.gt[req.key] = (Rc, tc)
+            t0 = time.perf_counter()
+            (e,) = est.estimate([req])
+            secs.append(time.perf_counter() - t0)
+            # estimated scan -> model map, normalised units: x_m = R_e^T (x_cam - t_e), x_cam = Rc x + tc
+            R_est = e.R.T @ Rc
+            t_est = e.R.T @ (tc - e.t) / MM_PER_UNIT
+            c = scan.mean(0)
+            for (Rg, tg), tag in (((np.eye(3), np.zeros(3)), "given"), ((R_ref, t_ref), "refined")):
+                rot = rotation_angle_deg(R_est, Rg)
+                shift = np.linalg.norm((R_est @ c + t_est) - (Rg @ c + tg)) / diameter
+                good = rot < 5 and shift < 0.02
+                if tag == "given":
+                    ok_given += good
+                    errs.append((rot, shift))
+                else:
+                    ok_ref += good
+        rows.append({"pair": f"{p.parent.name}/{p.name}", "diameter_units": diameter,
+                     "success_given": ok_given / a.starts, "success_refined": ok_ref / a.starts,
+                     "success_either": max(ok_given, ok_ref) / a.starts,
+                     "median_rot_err_deg": float(np.median([e[0] for e in errs])),
+                     "median_shift_pct": float(100 * np.median([e[1] for e in errs])),
+                     "seconds_per_start": float(np.mean(secs))})
+        print(json.dumps(rows[-1]), flush=True)
+    return rows
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--root", type=Path, default=Path("../shared/data/real/tudl_pairs"))
@@ -58,13 +181,20 @@ def main():
     ap.add_argument("--method", default="fpfh+icp")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=Path, default=None)
+    ap.add_argument("--checkpoint", default=None, help="--method flose: a geometry-only (--no-appearance) run")
+    ap.add_argument("--steps", type=int, default=2)
+    ap.add_argument("--hypotheses", type=int, default=16)
+    ap.add_argument("--points", type=int, default=None)
+    ap.add_argument("--refine", type=int, default=0, help="refinement (see the module docstring: it hurts on these simulated views)")
+    ap.add_argument("--oracle", action="store_true", help="--method flose: the flow replaced by the ground truth "
+                    "(30 %% outliers): checks the harness (views, frames, errors) independently of the model")
     a = ap.parse_args()
     pairs = sorted(p for p in a.root.glob("*/*") if (p / "scan_points.ply").is_file())
     if not pairs:
         raise SystemExit(f"no pairs under {a.root} (they come with ../shared)")
     rng = np.random.default_rng(a.seed)
-    rows = []
-    for p in pairs:
+    rows = run_flose(a, pairs, rng) if a.method == "flose" else []
+    for p in (pairs if a.method != "flose" else []):
         model, model_n = read_ply_points(p / "model_points.ply")
         scan, _ = read_ply_points(p / "scan_points.ply")
         model, idx = np.unique(model, axis=0, return_index=True)

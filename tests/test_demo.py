@@ -29,3 +29,14 @@ def test_demo_runs_end_to_end(tmp_path):
     if (SHARED / "data" / "real" / "lmo" / "test").is_dir():
         assert "lmo" in rep and "tyol" in rep
         assert (out / "flose_lmo-test.csv").is_file()
+
+
+def test_demo_paper_switch_runs_the_papers_inference(tmp_path):
+    """`flose demo --paper`: K = 10, one flow sample, ICP fitness, no refinement, the checkpoint's N (the default is
+    the accurate multi-hypothesis setting)."""
+    out = tmp_path / "demo"
+    assert main(["demo", "--paper", "--out", str(out), "--scenes", "1", "--images-per-scene", "1",
+                 "--real", str(tmp_path / "no_real"), "--threads", "1"]) == 0
+    st = json.loads((out / "demo_report.json").read_text())["settings"]
+    assert (st["steps"], st["hypotheses"], st["select"], st["refine"]) == (10, 1, "fitness", 0)
+    assert st["points"] == json.loads((DEFAULT_CHECKPOINT / "config.json").read_text())["n_points"]

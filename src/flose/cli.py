@@ -262,17 +262,24 @@ def demo(
     scenes: int = typer.Option(3, "--scenes"),
     images_per_scene: int = typer.Option(5, "--images-per-scene"),
     checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="default: the packaged model"),
-    steps: int = typer.Option(10, "--steps", help="Euler steps K"),
-    hypotheses: int = typer.Option(1, "--hypotheses", help="flow samples per object (1 = the paper)"),
-    select: str = typer.Option("fitness", "--select", help="fitness | depth: how one of the hypotheses is kept"),
-    points: Optional[int] = typer.Option(None, "--points", help="target/query points per flow sample (default: the checkpoint's N; fewer = faster)"),
-    refine: int = typer.Option(0, "--refine", help="refine the best R hypotheses (and their turns) on the dense cloud, choose again (0 = off)"),
+    steps: int = typer.Option(2, "--steps", help="Euler steps K"),
+    hypotheses: int = typer.Option(16, "--hypotheses", help="flow samples per object (1 = the paper)"),
+    select: str = typer.Option("depth", "--select", help="fitness | depth: how one of the hypotheses is kept"),
+    points: Optional[int] = typer.Option(128, "--points", help="target/query points per flow sample (the packaged checkpoint's N is 256)"),
+    refine: int = typer.Option(4, "--refine", help="refine the best R hypotheses (and their turns) on the dense cloud, choose again (0 = off)"),
+    paper: bool = typer.Option(False, "--paper", help="the paper's inference instead: K = 10, one sample, ICP fitness, no refinement, the checkpoint's N"),
     flips: bool = typer.Option(True, "--flips/--no-flips", help="with --refine: also try the refined hypotheses turned 180 deg"),
     real: Path = typer.Option(Path("../shared/data/real"), "--real", help="folder with the real lmo/ and tyol/ test sets"),
     threads: Optional[int] = typer.Option(None, "--threads"),
 ):
-    """The embedded default: poses on a synthetic test split and the real LM-O / TYO-L images, AR and stage times."""
+    """The embedded default: poses on a synthetic test split and the real LM-O / TYO-L images, AR and stage times.
+
+    Defaults: the most accurate setting measured for the packaged checkpoint (README, "Dense refinement and turned
+    hypotheses"); --paper runs the paper's inference settings."""
     from flose.demo import run_demo
+
+    if paper:
+        steps, hypotheses, select, points, refine = 10, 1, "fitness", None, 0
 
     run_demo(out, seed=seed, scenes=scenes, images_per_scene=images_per_scene, console=_console(),
              checkpoint=checkpoint, steps=steps, real_root=real, threads=threads, hypotheses=hypotheses, select=select,

@@ -101,7 +101,10 @@ def run_demo(out: Path, seed: int = 0, scenes: int = 3, images_per_scene: int = 
 
     write_json(out / "demo_report.json", report)
     c.print(f"demo total {total:.1f} s; overlays in {out}/overlays_*/, report {out / 'demo_report.json'}")
-    if hypotheses == 1:
-        c.print("more accurate with this checkpoint (synthetic AR 0.21 -> 0.66 and the real LM-O can posed right, at "
-                "~3.6x the time; README, 'Several hypotheses per object'): flose demo --steps 2 --hypotheses 16 --select depth")
+    flags = (f"--steps {steps} --hypotheses {hypotheses} --select {select}" + (f" --points {points}" if points else "")
+             + (f" --refine {refine}" + ("" if flips else " --no-flips") if refine else ""))
+    c.print(f"the same settings on your data: flose predict --dataset DIR --out FILE.csv {flags}")
+    if hypotheses == 1 and not refine:
+        c.print("more accurate with this checkpoint (synthetic AR 0.21 -> 0.93, the real LM-O and TYO-L objects posed right; "
+                "README, 'Dense refinement and turned hypotheses'): flose demo (without --paper)")
     return report

@@ -130,8 +130,8 @@ def turned_poses(R: np.ndarray, t: np.ndarray, centre: np.ndarray, axes: np.ndar
     through ``centre``, model frame), the model centre kept in place: three poses.
 
     These are the confusions a coarse estimate makes most often: a near-symmetric object seen from one side fits
-    its visible surface almost as well turned over (measured: on the real TYO-L basket the flow's hypotheses all
-    lie near such a turn of the right pose). ``x_cam = R1 x + t1`` with ``R1 = R F``, ``F = 2 a a^T - I``.
+    its visible surface almost as well turned over (measured: on the real TYO-L basket the chosen pose of two
+    seeds was such a turn of the right one). ``x_cam = R1 x + t1`` with ``R1 = R F``, ``F = 2 a a^T - I``.
     """
     R = np.asarray(R, dtype=np.float64)
     t = np.asarray(t, dtype=np.float64).reshape(3)
