@@ -41,11 +41,8 @@ from flose.registration import solve_pose_batch
 from flose.registration.types import ModelIndex, PoseResult, SolverParams
 
 STAGES = ("lift", "appearance", "encoder", "flow", "solver", "verify")
-#: target points (inside the mask) of the dense refinement (``refine``): every candidate is refined on
-#: REFINE_COARSE_POINTS random ones of a random subset of REFINE_POINTS, the REFINE_FINAL best again on all of it
+#: target points (inside the mask) of the dense refinement (``refine``); measured 1024 ~ 2048 in AR
 REFINE_POINTS = 1024
-REFINE_COARSE_POINTS = 256
-REFINE_FINAL = 2
 #: ICP of the dense refinement: point-to-plane converges in ~10-30 iterations from a near pose; the cap stops
 #: the turned poses that lead nowhere (measured: 50 keeps the AR of 3000 at a sixth of the time)
 REFINE_ICP = {"icp_mode": "point_to_plane", "icp_iterations": 50}
@@ -166,8 +163,8 @@ class PoseEstimator:
     ``"per-hypothesis"`` (each hypothesis draws its own subsample, one encoder pass per hypothesis; measured:
     no AR gain at 1.8x the cost).
     refine: how many of each object's best hypotheses (by ``select``) are refined by ICP on the dense target
-    cloud (point-to-plane, :data:`REFINE_ICP`: all candidates on :data:`REFINE_COARSE_POINTS` mask points, the
-    :data:`REFINE_FINAL` best again on :data:`REFINE_POINTS`) and chosen from again (0: off, the paper). flips: with ``refine``, each refined hypothesis also enters turned by 180 degrees about
+    cloud (:data:`REFINE_POINTS` mask points, point-to-plane, :data:`REFINE_ICP`) and chosen from again
+    (0: off, the paper). flips: with ``refine``, each refined hypothesis also enters turned by 180 degrees about
     each principal axis of the model (:func:`flose.registration.verify.turned_poses`), so 4 x ``refine``
     candidates; meant for ``select="depth"`` (fitness cannot tell a pose from its turn). Beyond the paper;
     measured in the README ("Dense refinement and turned hypotheses").
@@ -375,13 +372,11 @@ class PoseEstimator:
         """One pose per object from its H solver results ``sols[j*H:(j+1)*H]``: ``{j: (PoseResult, hypothesis
         index it came from, depth check or nan)}``. Without ``refine``: :meth:`choose_hypothesis`. With it: the
         ``refine`` best (by :meth:`hypothesis_keys`), plus their turns (``flips``), refined by one batched ICP on
-        :data:`REFINE_COARSE_POINTS` dense mask points of every object; the :data:`REFINE_FINAL` best of those again
-        on :data:`REFINE_POINTS`; then :meth:`choose_hypothesis` among the finals."""
+        the dense target cloud of every object, then :meth:`choose_hypothesis` among the refined ones."""
         from flose.registration.icp_refine import IcpJob, icp_batch
         from flose.geometry.rigid import invert
 
-        icp_params = self.params.replace(**REFINE_ICP)
-        picks, groups, jobs, dense = {}, {}, [], {}
+        picks, groups, jobs = {}, {}, []
         for j, i in enumerate(valid):
             cand = sols[j * H:(j + 1) * H]
             r, tc, st = requests[i], clouds[i], states[i]
@@ -397,8 +392,6 @@ class PoseEstimator:
             P = tc.points[tc.inside()] if tc.inside().sum() >= 16 else tc.points
             if len(P) > REFINE_POINTS:
                 P = P[np.random.default_rng([self.seed, i]).choice(len(P), REFINE_POINTS, replace=False)]
-            dense[j] = P
-            Pc = P[np.random.default_rng([self.seed, i, 1]).permutation(len(P))[:REFINE_COARSE_POINTS]]
             if self.flips and st.axes is None:
                 from flose.registration.verify import principal_axes
 
@@ -413,37 +406,23 @@ class PoseEstimator:
                     starts += turned_poses(R, t, *st.axes)
                 for Rs, ts in starts:
                     groups[j].append((h, len(jobs)))
-                    jobs.append(IcpJob(Pc, st.index, *invert(Rs, ts)))
-        outs = icp_batch(jobs, icp_params) if jobs else []
-        coarse, jobs2, groups2 = {}, [], {}
+                    jobs.append(IcpJob(P, st.index, *invert(Rs, ts)))
+        outs = icp_batch(jobs, self.params.replace(**REFINE_ICP)) if jobs else []
         for j, members in groups.items():
             i = valid[j]
             r, tc, st = requests[i], clouds[i], states[i]
-            coarse[j] = [self._refined(sols[j * H + h], outs[k], items[j * H + h], r.diameter, h) for h, k in members]
-            keys = self.hypothesis_keys(r, tc, st, coarse[j])
-            best = sorted(range(len(members)), key=lambda m: keys[m], reverse=True)[:REFINE_FINAL]
-            groups2[j] = []
-            for m in best:
-                groups2[j].append((members[m][0], len(jobs2)))
-                jobs2.append(IcpJob(dense[j], st.index, coarse[j][m].R, coarse[j][m].t))
-        outs2 = icp_batch(jobs2, icp_params) if jobs2 else []
-        for j, members in groups2.items():
-            i = valid[j]
-            r, tc, st = requests[i], clouds[i], states[i]
-            final = [self._refined(sols[j * H + h], outs2[k], items[j * H + h], r.diameter, h) for h, k in members]
-            b = self.choose_hypothesis(r, tc, st, final)
-            picks[j] = (final[b], members[b][0], self._check(r, tc, st, final[b]) if self.select == "depth" else float("nan"))
+            refined = []
+            for h, k in members:
+                src, o = sols[j * H + h], outs[k]
+                T, T_hat = items[j * H + h][0], items[j * H + h][1]
+                res = np.linalg.norm(T @ o.R.T + o.t - T_hat, axis=1) < self.params.ransac_threshold(r.diameter)
+                refined.append(PoseResult(o.R, o.t, float(res.mean()), int(res.sum()), o.fitness, o.rmse,
+                                          iterations={**src.iterations, "refine_icp": o.iterations},
+                                          seconds=src.seconds, method=src.method + "+refine", ok=src.ok,
+                                          message=src.message, inliers=res, info={**src.info, "refined_from": h}))
+            b = self.choose_hypothesis(r, tc, st, refined)
+            picks[j] = (refined[b], members[b][0], self._check(r, tc, st, refined[b]) if self.select == "depth" else float("nan"))
         return picks
-
-    def _refined(self, src, o, item, diameter: float, h: int) -> PoseResult:
-        """PoseResult of the refinement ICP output ``o`` started from hypothesis ``h`` (solver result ``src``,
-        ``item`` = its (T, T_hat, index)): inliers recounted against the hypothesis' correspondences."""
-        T, T_hat = item[0], item[1]
-        res = np.linalg.norm(T @ o.R.T + o.t - T_hat, axis=1) < self.params.ransac_threshold(diameter)
-        return PoseResult(o.R, o.t, float(res.mean()), int(res.sum()), o.fitness, o.rmse,
-                          iterations={**src.iterations, "refine_icp": src.iterations.get("refine_icp", 0) + o.iterations},
-                          seconds=src.seconds, method=src.method + "+refine", ok=src.ok, message=src.message,
-                          inliers=res, info={**src.info, "refined_from": h})
 
     def _check(self, r: PoseRequest, tc, st: _ObjectState, c) -> float:
         """Depth consistency (:func:`flose.registration.verify.depth_consistency`) of one solver result."""
