@@ -57,7 +57,7 @@ def run(name, ds_root, a, out, report):
                 for fl in ([bool(int(x)) for x in a.flips.split(",")] if R else [True]):
                     for sel in (("fitness",) if H == 1 and not R else a.selects.split(",")):
                         kw = dict(steps=K, hypotheses=H, threads=a.threads, points=a.points, draws=a.draws, refine=R, flips=fl,
-                                  seed=a.seed)
+                                  seed=a.seed, solver=a.solver)
                         if sel == "best-of-H":
                             syms = {o: symmetry_transformations(ds.models_info[o].symmetries) for o in ds.models_info}
                             est = BestOfH(a.checkpoint, **kw, gt=gt, syms=syms)
@@ -68,7 +68,8 @@ def run(name, ds_root, a, out, report):
                         wall = time.perf_counter() - t0
                         key = (f"K={K} H={H} " + (f"N={a.points} " if a.points else "")
                                + ("per-hypothesis-draws " if a.draws != "shared" else "")
-                               + (f"refine={R}{'' if fl else ' no-flips'} " if R else "") + (f"seed={a.seed} " if a.seed else "") + sel)
+                               + (f"refine={R}{'' if fl else ' no-flips'} " if R else "") + (f"seed={a.seed} " if a.seed else "")
+                               + (f"solver={a.solver} " if a.solver != "ransac+icp" else "") + sel)
                         res[key] = {**score(ds_root, [(r.key, e.R, e.t, e.score, dt) for r, e, dt in items],
                                             out / f"{name}_{key.replace(' ', '_')}.csv", subset=a.max_images is not None),
                                     "seconds_per_object": {k: float(np.mean([e.times.get(k, 0) for _, e, _ in items]))
@@ -147,6 +148,7 @@ def main():
     ap.add_argument("--points", type=int, default=None, help="points per flow sample (default: the checkpoint's N)")
     ap.add_argument("--draws", default="shared", help="shared | per-hypothesis (each hypothesis its own point subsample)")
     ap.add_argument("--selects", default="fitness,depth,best-of-H", help="selections to run for H > 1")
+    ap.add_argument("--solver", default="ransac+icp", help="pose solver of every run (svd, svd+icp, ransac, ransac+icp, ...)")
     ap.add_argument("--seed", type=int, default=0, help="estimator seed (flow noise, point subsets) of the runs")
     ap.add_argument("--refine", default="0", help="comma list: best hypotheses refined on the dense cloud (0 = off)")
     ap.add_argument("--flips", default="1", help="comma list of 0/1: with --refine, also the 180-degree turns")

@@ -44,7 +44,8 @@ STAGES = ("lift", "appearance", "encoder", "flow", "solver", "verify")
 #: target points (inside the mask) of the dense refinement (``refine``); measured 1024 ~ 2048 in AR
 REFINE_POINTS = 1024
 #: ICP of the dense refinement: point-to-plane converges in ~10-30 iterations from a near pose; the cap stops
-#: the turned poses that lead nowhere (measured: 50 keeps the AR of 3000 at a sixth of the time)
+#: the turned poses that lead nowhere (measured: 50 keeps the synthetic AR of 3000, 0.929 vs 0.931, at a fifth of
+#: the time per object)
 REFINE_ICP = {"icp_mode": "point_to_plane", "icp_iterations": 50}
 DEFAULT_CHECKPOINT = Path(__file__).parent / "assets" / "default_model"
 
@@ -112,7 +113,8 @@ class PoseEstimate:
         return {"obj_id": int(self.obj_id), "R": np.asarray(self.R).reshape(9).tolist(),
                 "t": np.asarray(self.t).reshape(3).tolist(), "score": float(self.score), "ok": bool(self.ok),
                 "message": self.message, "inlier_ratio": float(self.inlier_ratio), "fitness": float(self.fitness),
-                "depth_check": None if not np.isfinite(self.check) else float(self.check), "times_s": {k: float(v) for k, v in self.times.items()}, "units": "mm, model->camera, R row-major"}
+                "depth_check": None if not np.isfinite(self.check) else float(self.check),
+                "times_s": {k: float(v) for k, v in self.times.items()}, "units": "mm, model->camera, R row-major"}
 
 
 @dataclass
@@ -373,8 +375,9 @@ class PoseEstimator:
         index it came from, depth check or nan)}``. Without ``refine``: :meth:`choose_hypothesis`. With it: the
         ``refine`` best (by :meth:`hypothesis_keys`), plus their turns (``flips``), refined by one batched ICP on
         the dense target cloud of every object, then :meth:`choose_hypothesis` among the refined ones."""
-        from flose.registration.icp_refine import IcpJob, icp_batch
         from flose.geometry.rigid import invert
+        from flose.registration.icp_refine import IcpJob, icp_batch
+        from flose.registration.verify import principal_axes, turned_poses
 
         picks, groups, jobs = {}, {}, []
         for j, i in enumerate(valid):
@@ -389,22 +392,16 @@ class PoseEstimator:
             if not top:  # nothing to refine: the solver's fallback of the first hypothesis
                 picks[j] = (cand[0], 0, float("nan"))
                 continue
-            P = tc.points[tc.inside()] if tc.inside().sum() >= 16 else tc.points
+            inside = tc.inside()
+            P = tc.points[inside] if inside.sum() >= 16 else tc.points
             if len(P) > REFINE_POINTS:
                 P = P[np.random.default_rng([self.seed, i]).choice(len(P), REFINE_POINTS, replace=False)]
             if self.flips and st.axes is None:
-                from flose.registration.verify import principal_axes
-
                 st.axes = principal_axes(st.qs.points)
             groups[j] = []
             for h in top:
                 R, t = cand[h].model_to_camera()
-                starts = [(R, t)]
-                if self.flips:
-                    from flose.registration.verify import turned_poses
-
-                    starts += turned_poses(R, t, *st.axes)
-                for Rs, ts in starts:
+                for Rs, ts in [(R, t)] + (turned_poses(R, t, *st.axes) if self.flips else []):
                     groups[j].append((h, len(jobs)))
                     jobs.append(IcpJob(P, st.index, *invert(Rs, ts)))
         outs = icp_batch(jobs, self.params.replace(**REFINE_ICP)) if jobs else []
