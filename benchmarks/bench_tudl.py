@@ -61,6 +61,52 @@ def refined_gt(scan, model, model_n, diameter) -> tuple[np.ndarray, np.ndarray]:
     return r.transformation[:3, :3].copy(), r.transformation[:3, 3].copy()
 
 
+def load_pair(p: Path):
+    """(model points, their normals, scan points, diameter, refined-GT R, t) of one pair folder (units)."""
+    from scipy.spatial import ConvexHull
+    from scipy.spatial.distance import pdist
+
+    model, model_n = read_ply_points(p / "model_points.ply")
+    scan, _ = read_ply_points(p / "scan_points.ply")
+    model, idx = np.unique(model, axis=0, return_index=True)
+    model_n = model_n[idx]
+    diameter = float(pdist(model[ConvexHull(model).vertices]).max())
+    R_ref, t_ref = refined_gt(scan, model, model_n, diameter)
+    return model, model_n, scan, diameter, R_ref, t_ref
+
+
+class PairTally:
+    """Successes of one pair's starts: within 5 deg and 2 % of the diameter of the given alignment (identity) or
+    of its ICP-refined version; errors against the given one."""
+
+    def __init__(self, name: str, scan: np.ndarray, diameter: float, R_ref: np.ndarray, t_ref: np.ndarray):
+        self.name, self.c, self.diameter, self.ref = name, scan.mean(0), diameter, (R_ref, t_ref)
+        self.ok_given = self.ok_ref = 0
+        self.errs, self.secs = [], []
+
+    def add(self, R_est: np.ndarray, t_est: np.ndarray, seconds: float) -> None:
+        """R_est, t_est: the estimated scan -> model map (units)."""
+        self.secs.append(seconds)
+        for (Rg, tg), tag in (((np.eye(3), np.zeros(3)), "given"), (self.ref, "refined")):
+            rot = rotation_angle_deg(R_est, Rg)
+            shift = np.linalg.norm((R_est @ self.c + t_est) - (Rg @ self.c + tg)) / self.diameter
+            good = rot < 5 and shift < 0.02
+            if tag == "given":
+                self.ok_given += good
+                self.errs.append((rot, shift))
+            else:
+                self.ok_ref += good
+
+    def row(self) -> dict:
+        n = len(self.secs)
+        return {"pair": self.name, "diameter_units": self.diameter,
+                "success_given": self.ok_given / n, "success_refined": self.ok_ref / n,
+                "success_either": max(self.ok_given, self.ok_ref) / n,
+                "median_rot_err_deg": float(np.median([e[0] for e in self.errs])),
+                "median_shift_pct": float(100 * np.median([e[1] for e in self.errs])),
+                "seconds_per_start": float(np.mean(self.secs))}
+
+
 def poisson_mesh(points_mm: np.ndarray, normals: np.ndarray, obj_id: int):
     """ObjectModel (mm) from oriented points: Open3D screened Poisson (depth 8), low-density fringe removed."""
     import open3d as o3d
@@ -117,9 +163,7 @@ def run_flose(a, pairs, rng) -> list[dict]:
     from scipy.spatial import cKDTree
 
     from flose.data.types import Camera
-    from flose.pipeline import PoseEstimator, PoseRequest
-
-    from flose.pipeline import OracleFlowEstimator
+    from flose.pipeline import OracleFlowEstimator, PoseEstimator, PoseRequest
 
     kw = dict(steps=a.steps, hypotheses=a.hypotheses, select="depth", threads=1, points=a.points, refine=a.refine,
               allow_unseen=True)
@@ -128,48 +172,22 @@ def run_flose(a, pairs, rng) -> list[dict]:
         raise SystemExit(f"{a.checkpoint} uses appearance features; the pairs have no RGB: pass a --no-appearance run")
     rows = []
     for k, p in enumerate(pairs):
-        model, model_n = read_ply_points(p / "model_points.ply")
-        scan, _ = read_ply_points(p / "scan_points.ply")
-        model, idx = np.unique(model, axis=0, return_index=True)
-        model_n = model_n[idx]
-        from scipy.spatial import ConvexHull
-        from scipy.spatial.distance import pdist
-
-        diameter = float(pdist(model[ConvexHull(model).vertices]).max())
-        R_ref, t_ref = refined_gt(scan, model, model_n, diameter)
+        model, model_n, scan, diameter, R_ref, t_ref = load_pair(p)
+        tally = PairTally(f"{p.parent.name}/{p.name}", scan, diameter, R_ref, t_ref)
         mesh = poisson_mesh(model * MM_PER_UNIT, model_n, obj_id=100 + k)
         _, nn = cKDTree(model).query(scan)
         view = model_n[nn].mean(0)  # the side the scanned surface faces: where the sensor stood
-        ok_given = ok_ref = 0
-        errs, secs = [], []
-        for _ in range(a.starts):
+        for s in range(a.starts):
             depth, mask, K, Rc, tc = virtual_view(scan * MM_PER_UNIT, view / np.linalg.norm(view), rng)
             req = PoseRequest(depth, Camera(K, depth.shape[1], depth.shape[0]), mesh, diameter * MM_PER_UNIT, mask=mask,
-                              key=(k, len(secs)))
+                              key=(k, s))
             if a.oracle:
                 est.gt[req.key] = (Rc, tc)
             t0 = time.perf_counter()
             (e,) = est.estimate([req])
-            secs.append(time.perf_counter() - t0)
             # estimated scan -> model map, normalised units: x_m = R_e^T (x_cam - t_e), x_cam = Rc x + tc
-            R_est = e.R.T @ Rc
-            t_est = e.R.T @ (tc - e.t) / MM_PER_UNIT
-            c = scan.mean(0)
-            for (Rg, tg), tag in (((np.eye(3), np.zeros(3)), "given"), ((R_ref, t_ref), "refined")):
-                rot = rotation_angle_deg(R_est, Rg)
-                shift = np.linalg.norm((R_est @ c + t_est) - (Rg @ c + tg)) / diameter
-                good = rot < 5 and shift < 0.02
-                if tag == "given":
-                    ok_given += good
-                    errs.append((rot, shift))
-                else:
-                    ok_ref += good
-        rows.append({"pair": f"{p.parent.name}/{p.name}", "diameter_units": diameter,
-                     "success_given": ok_given / a.starts, "success_refined": ok_ref / a.starts,
-                     "success_either": max(ok_given, ok_ref) / a.starts,
-                     "median_rot_err_deg": float(np.median([e[0] for e in errs])),
-                     "median_shift_pct": float(100 * np.median([e[1] for e in errs])),
-                     "seconds_per_start": float(np.mean(secs))})
+            tally.add(e.R.T @ Rc, e.R.T @ (tc - e.t) / MM_PER_UNIT, time.perf_counter() - t0)
+        rows.append(tally.row())
         print(json.dumps(rows[-1]), flush=True)
     return rows
 
@@ -195,45 +213,18 @@ def main():
     rng = np.random.default_rng(a.seed)
     rows = run_flose(a, pairs, rng) if a.method == "flose" else []
     for p in (pairs if a.method != "flose" else []):
-        model, model_n = read_ply_points(p / "model_points.ply")
-        scan, _ = read_ply_points(p / "scan_points.ply")
-        model, idx = np.unique(model, axis=0, return_index=True)
-        model_n = model_n[idx]
-        from scipy.spatial.distance import pdist
-        from scipy.spatial import ConvexHull
-
-        diameter = float(pdist(model[ConvexHull(model).vertices]).max())
+        model, model_n, scan, diameter, R_ref, t_ref = load_pair(p)
         params = SolverParams().in_units(MM_PER_UNIT)  # the paper's 1 cm thresholds in these units
-        R_ref, t_ref = refined_gt(scan, model, model_n, diameter)
-        ok_given = ok_ref = 0
-        secs = []
-        errs = []
+        tally = PairTally(f"{p.parent.name}/{p.name}", scan, diameter, R_ref, t_ref)
         for _ in range(a.starts):
             Rs = random_rotation(rng)
             ts = rng.uniform(-1, 1, 3) * diameter
             moved = scan @ Rs.T + ts  # what the solver sees
             t0 = time.perf_counter()
             res = solve_pose(moved, None, model, a.method, Q_normals=model_n, params=params, diameter=diameter)
-            secs.append(time.perf_counter() - t0)
-            # estimated scan->model map = res.R @ (Rs x + ts) + res.t; compare with identity / refined
-            R_est = res.R @ Rs
-            t_est = res.R @ ts + res.t
-            c = scan.mean(0)
-            for (Rg, tg), tag in (((np.eye(3), np.zeros(3)), "given"), ((R_ref, t_ref), "refined")):
-                rot = rotation_angle_deg(R_est, Rg)
-                shift = np.linalg.norm((R_est @ c + t_est) - (Rg @ c + tg)) / diameter
-                good = rot < 5 and shift < 0.02
-                if tag == "given":
-                    ok_given += good
-                    errs.append((rot, shift))
-                else:
-                    ok_ref += good
-        rows.append({"pair": f"{p.parent.name}/{p.name}", "diameter_units": diameter,
-                     "success_given": ok_given / a.starts, "success_refined": ok_ref / a.starts,
-                     "success_either": max(ok_given, ok_ref) / a.starts,
-                     "median_rot_err_deg": float(np.median([e[0] for e in errs])),
-                     "median_shift_pct": float(100 * np.median([e[1] for e in errs])),
-                     "seconds_per_start": float(np.mean(secs))})
+            # estimated scan->model map = res.R @ (Rs x + ts) + res.t
+            tally.add(res.R @ Rs, res.R @ ts + res.t, time.perf_counter() - t0)
+        rows.append(tally.row())
         print(json.dumps(rows[-1]), flush=True)
     summary = {"method": a.method, "starts_per_pair": a.starts, "pairs": rows,
                "mean_success_given": float(np.mean([r["success_given"] for r in rows])),
