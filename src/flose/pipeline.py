@@ -44,8 +44,8 @@ STAGES = ("lift", "appearance", "encoder", "flow", "solver", "verify")
 #: target points (inside the mask) of the dense refinement (``refine``); measured 1024 ~ 2048 in AR
 REFINE_POINTS = 1024
 #: ICP of the dense refinement: point-to-plane converges in ~10-30 iterations from a near pose; the cap stops
-#: the turned poses that lead nowhere (measured: 50 keeps the synthetic AR of 3000, 0.929 vs 0.931, at a fifth of
-#: the time per object)
+#: the turned poses that lead nowhere (measured by changing this cap, demo's synthetic split, K=2 N=128 H=16
+#: refine 4: 50 keeps the AR of 3000, 0.929 vs 0.931, at a fifth of the time per object)
 REFINE_ICP = {"icp_mode": "point_to_plane", "icp_iterations": 50}
 DEFAULT_CHECKPOINT = Path(__file__).parent / "assets" / "default_model"
 
@@ -230,6 +230,7 @@ class PoseEstimator:
         self._objects: dict[str, _ObjectState] = {}
         self._fp_by_id: dict[int, tuple] = {}
         self._observations: dict[int, tuple] = {}
+        self._checks: dict[int, tuple] = {}
 
     def _default_cache(self) -> Path:
         # a training run caches in RUN/features; the packaged checkpoint (and read-only runs) in the user cache
@@ -284,6 +285,7 @@ class PoseEstimator:
             return []
         n = len(requests)
         self._observations = {}  # id(target cloud) -> (cloud, DepthObservation), for this call's depth checks
+        self._checks = {}  # id(solver result) -> (result, depth check), computed once per pose in this call
         times = {k: 0.0 for k in STAGES}
         t0 = time.perf_counter()
         states = [self.prepare_object(r.model, r.diameter) for r in requests]
@@ -431,10 +433,15 @@ class PoseEstimator:
             from flose.geometry.render import ModelScene
 
             st.scene = ModelScene(r.model)
+        hit = self._checks.get(id(c))
+        if hit is not None and hit[0] is c:  # ranking and reporting ask for the same pose's check
+            return hit[1]
         obs = self._observations.get(id(tc))
         if obs is None or obs[0] is not tc:
             obs = self._observations[id(tc)] = (tc, DepthObservation.of(r.depth, tc.mask, r.camera.K))
-        return depth_consistency(st.scene, obs[1], *c.model_to_camera(), r.diameter).score
+        score = depth_consistency(st.scene, obs[1], *c.model_to_camera(), r.diameter).score
+        self._checks[id(c)] = (c, score)
+        return score
 
     def hypothesis_keys(self, r: PoseRequest, tc, st: _ObjectState, cand: list) -> list[tuple]:
         """Sort key per hypothesis (larger = better) under ``self.select``: ``(ok, depth check, fitness)`` or
