@@ -139,13 +139,15 @@ def train(
     split: str = typer.Option("train_pbr", "--split"),
     preset: str = typer.Option("cpu", "--preset", help="cpu | paper | tiny"),
     phase: Optional[str] = typer.Option(None, "--phase", help="encoder | flow (default: both, encoder first)"),
-    max_minutes: Optional[float] = typer.Option(None, "--max-minutes", help="time budget, split 30/70 over the phases"),
+    max_minutes: Optional[float] = typer.Option(None, "--max-minutes", help="time budget of the whole run (30 % encoder, the rest flow); "
+                                                "the learning-rate schedules are fitted to it"),
     resume: bool = typer.Option(False, "--resume", help="continue from RUN_DIR/train_state"),
     init: Optional[Path] = typer.Option(None, "--init", help="initialise from a run dir / safetensors (by name, matching shapes)"),
     steps_encoder: Optional[int] = typer.Option(None, "--steps-encoder"),
     steps_flow: Optional[int] = typer.Option(None, "--steps-flow"),
     batch_size: Optional[int] = typer.Option(None, "--batch-size", help="samples per optimiser step over all devices"),
     micro_batch: Optional[int] = typer.Option(None, "--micro-batch", help="samples per device per forward pass"),
+    points: Optional[int] = typer.Option(None, "--points", help="target/query points per training sample N (default: the preset's)"),
     appearance: Optional[str] = typer.Option(None, "--appearance", help="appearance backend spec (xfeat, rgb, dinov2:/path, ...)"),
     no_appearance: bool = typer.Option(False, "--no-appearance", help="ablation: overlap features only"),
     no_overlap: bool = typer.Option(False, "--no-overlap", help="ablation: appearance features only"),
@@ -171,6 +173,10 @@ def train(
         if val is not None:
             tr = replace(tr, **{name: val})
     kw = {"train": tr}
+    if points is not None:
+        if points < 16:
+            raise typer.BadParameter(f"--points {points}: use at least 16 points per sample")
+        kw["n_points"] = points
     if appearance:
         kw["appearance"] = appearance
     if no_appearance:

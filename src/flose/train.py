@@ -267,12 +267,18 @@ class _PhaseModule(nn.Module):
         return self.model.flow_loss(batch)
 
 
-def _lr_factor(step: int, total: int, warmup: int, schedule: str) -> float:
+def _lr_factor(step: int, total: int, warmup: int, schedule: str, progress: float | None = None) -> float:
+    """Learning-rate multiplier at optimiser ``step`` of ``total``: linear warm-up, then the schedule.
+
+    progress: the fraction of the phase done, in [0, 1], when a time budget fits the schedule to the minutes
+    (``Trainer.done_fraction``); the schedule then runs on the virtual step ``progress * total`` (never behind
+    ``step``), so a budget-stopped phase ends at the schedule's tail instead of in the middle of it."""
     if step < warmup:
         return (step + 1) / max(1, warmup)
     if schedule == "constant":
         return 1.0
-    p = (step - warmup) / max(1, total - warmup)
+    v = step if progress is None else max(float(step), progress * total)
+    p = (v - warmup) / max(1, total - warmup)
     if schedule == "step":
         return 1.0 if p < 0.6 else (0.1 if p < 0.85 else 0.01)
     return 0.5 * (1 + math.cos(math.pi * min(1.0, p))) * 0.99 + 0.01
@@ -283,6 +289,15 @@ def _dist_env():
     rank = int(os.environ.get("RANK", "0"))
     local = int(os.environ.get("LOCAL_RANK", "0"))
     return world, rank, local
+
+
+def _agree_max(x: float, device: torch.device, world: int) -> float:
+    """The largest ``x`` over all processes (one value for all of them under DDP; ``x`` itself alone)."""
+    if world <= 1:
+        return float(x)
+    t = torch.tensor([x], dtype=torch.float64, device=device if device.type == "cuda" else "cpu")
+    torch.distributed.all_reduce(t, op=torch.distributed.ReduceOp.MAX)
+    return float(t.item())
 
 
 def _flatten_optimizer(opt: torch.optim.Optimizer) -> tuple[dict, dict]:
@@ -337,6 +352,11 @@ class Trainer:
         self.ema = {k: v.detach().clone().float() for k, v in trainable.state_dict().items()}
         self.step = 0
         self.elapsed = 0.0
+        # time-fitted schedule (``run(budget_s=...)``): the phase's progress is the larger of step / total and
+        # the share of the budget spent, counted from the progress ``p0`` it had when this run started
+        self.budget_s: float | None = None
+        self.p0 = 0.0
+        self._t_call = 0.0
         amp = tc.amp if tc.amp != "auto" else ("bf16" if device.type == "cuda" else "fp32")
         self.autocast = (lambda: torch.autocast(device.type, dtype=torch.bfloat16)) if amp == "bf16" else None
         self.state_path = self.run_dir / "train_state" / f"{phase}.safetensors"
@@ -352,7 +372,8 @@ class Trainer:
         tensors.update(ot)
         save_safetensors(self.state_path, tensors)
         write_json(self.state_path.with_suffix(".json"), {"phase": self.phase, "step": self.step, "elapsed_s": self.elapsed,
-                                                          "total_steps": self.total, "optimizer": om})
+                                                          "total_steps": self.total, "progress": self.done_fraction(),
+                                                          "optimizer": om})
 
     def load_checkpoint(self) -> bool:
         js = self.state_path.with_suffix(".json")
@@ -364,7 +385,23 @@ class Trainer:
         self.ema = {k[4:]: v.float().clone() for k, v in d.items() if k.startswith("ema.")}
         self.opt.load_state_dict(_unflatten_optimizer(d, meta["optimizer"]))
         self.step, self.elapsed = int(meta["step"]), float(meta["elapsed_s"])
+        # a budget-fitted run may be ahead of step / total; a longer schedule (--resume --steps-*) restarts
+        # the count from the steps done
+        saved_p = float(meta.get("progress", 0.0))
+        self.p0 = saved_p if int(meta.get("total_steps", self.total)) == self.total else self.step / max(1, self.total)
         return True
+
+    def done_fraction(self) -> float:
+        """Fraction of the phase done, in [0, 1]: step / total, or with a time budget the larger of that and
+        ``p0 + (1 - p0) * minutes spent / budget`` (the wall time is the slowest process's under DDP)."""
+        p = self.step / max(1, self.total)
+        if self.budget_s:
+            p = max(p, self.p0 + (1.0 - self.p0) * self._t_call / self.budget_s)
+        return min(1.0, p)
+
+    def _tick(self, t_start: float) -> None:
+        """Update the wall time of this run (all processes agree on the largest, so they share one learning rate)."""
+        self._t_call = _agree_max(time.perf_counter() - t_start, self.device, self.world)
 
     def export(self) -> Path:
         """Final (EMA) weights of the phase -> RUN_DIR/<encoder|flow>.safetensors."""
@@ -380,7 +417,8 @@ class Trainer:
         if self.phase == "flow":
             self.model.encoder.eval()
         for g in self.opt.param_groups:
-            g["lr"] = self.base_lr * _lr_factor(self.step, self.total, tc.warmup_steps, tc.schedule)
+            g["lr"] = self.base_lr * _lr_factor(self.step, self.total, tc.warmup_steps, tc.schedule,
+                                                self.done_fraction() if self.budget_s else None)
         self.opt.zero_grad(set_to_none=True)
         logs: dict = {}
         for a in range(self.accum):
@@ -432,10 +470,17 @@ class Trainer:
 
     def run(self, budget_s: float | None = None, resume: bool = False, stop_at_step: int | None = None) -> dict:
         """Train until ``total`` steps, the time budget, or ``stop_at_step`` (a scripted interruption:
-        the checkpoint is written as if the run had been stopped there)."""
+        the checkpoint is written as if the run had been stopped there).
+
+        budget_s: wall seconds for this call. The learning-rate schedule is fitted to it (``done_fraction``): the
+        cosine reaches its tail when the budget is spent, however many steps that took, so a budget-stopped
+        phase is as annealed as a finished one. Without a budget the schedule is a function of the step alone
+        (bit-reproducible, resumable to the same weights)."""
         tc = self.cfg.train
         if resume and self.load_checkpoint() and self.rank == 0:
             print(f"[{self.phase}] resumed at step {self.step}/{self.total}")
+        self.budget_s = budget_s if budget_s and budget_s > 0 else None
+        self._t_call = 0.0
         t_start = time.perf_counter()
         last_ckpt = time.perf_counter()
         bar = None
@@ -449,7 +494,7 @@ class Trainer:
         last: dict = {}
         stopped_by_budget = False
         try:
-            while self.step < self.total:
+            while self.step < self.total and self.done_fraction() < 1.0:
                 t0 = time.perf_counter()
                 logs = self.train_step()
                 self.elapsed += time.perf_counter() - t0
@@ -472,9 +517,11 @@ class Trainer:
                 if tc.checkpoint_minutes > 0 and time.perf_counter() - last_ckpt > 60 * tc.checkpoint_minutes:
                     self.save_checkpoint()
                     last_ckpt = time.perf_counter()
-                if budget_s is not None and time.perf_counter() - t_start > budget_s:
-                    stopped_by_budget = True
-                    break
+                if self.budget_s is not None:
+                    self._tick(t_start)
+                    if self.step < self.total and self.done_fraction() >= 1.0:
+                        stopped_by_budget = True
+                        break
                 if stop_at_step is not None and self.step >= stop_at_step:
                     break
         finally:
@@ -486,7 +533,8 @@ class Trainer:
         self.export()
         final = self.validate() if self.rank == 0 else {}
         return {"phase": self.phase, "steps": self.step, "total_steps": self.total, "elapsed_s": self.elapsed,
-                "stopped_by_budget": stopped_by_budget, "last": last, "final_val": final}
+                "wall_s": time.perf_counter() - t_start, "stopped_by_budget": stopped_by_budget,
+                "progress": self.done_fraction(), "last": last, "final_val": final}
 
 
 class _nullcontext:
@@ -518,12 +566,15 @@ def train(cfg: FloseConfig, dataset: str | Path, split: str, run_dir: str | Path
           max_minutes: float | None = None, resume: bool = False, init: str | Path | None = None,
           progress: bool = True, device: str | None = None, max_images: int | None = None,
           stop_at_step: int | None = None, resume_steps: dict | None = None) -> dict:
-    """Train both phases (or one) into ``run_dir``. ``max_minutes`` is split 30 % / 70 % over the phases.
+    """Train both phases (or one) into ``run_dir``. ``max_minutes`` bounds the whole call: the encoder gets 30 %
+    of it (after data preparation), the flow the rest; each phase's learning-rate schedule is fitted to its
+    minutes (``Trainer.run``), so a budget-stopped run ends annealed.
 
     resume_steps: with ``resume``, new schedule lengths for the saved run, e.g. ``{"steps_flow": 3100}``
     (``flose train --resume --steps-flow N``): the run continues from its checkpoint on a cosine schedule that
     now spans N steps (longer: training goes on; shorter than done: the phase is complete). Everything else
     comes from the run's ``config.json``."""
+    t_call = time.perf_counter()
     run_dir = Path(run_dir)
     world, rank, local = _dist_env()
     if device is None:
@@ -588,14 +639,23 @@ def train(cfg: FloseConfig, dataset: str | Path, split: str, run_dir: str | Path
                                               "dataset": str(Path(dataset).resolve()), "split": split,
                                               "train_instances": len(data.train_idx), "val_instances": len(data.val_idx)})
     phases = [phase] if phase else list(PHASES)
-    budgets = {"encoder": 0.3, "flow": 0.7} if len(phases) == 2 else {phases[0]: 1.0}
+    # --max-minutes counts from the start of this call (data preparation included); the encoder gets 30 % of
+    # what is left after the preparation, the flow everything that is left when the encoder is done (an
+    # encoder that finishes early hands its minutes on)
+    share = {"encoder": 0.3, "flow": 1.0} if len(phases) == 2 else {phases[0]: 1.0}
     for ph in phases:
         if ph not in PHASES:
             raise FloseInputError(None, f"unknown phase {ph!r}", "use --phase encoder or --phase flow")
-        budget = None if max_minutes is None else 60.0 * max_minutes * budgets[ph]
+        budget = None
+        if max_minutes is not None:
+            left = 60.0 * max_minutes - (time.perf_counter() - t_call)
+            budget = max(1.0, share[ph] * _agree_max(left, dev, world))
         tr = Trainer(cfg, model, data, run_dir, ph, dev, progress=progress)
         done_json = tr.state_path.with_suffix(".json")
-        if resume and done_json.is_file() and json.loads(done_json.read_text())["step"] >= tr.total and (run_dir / f"{ph}.safetensors").is_file():
+        done = json.loads(done_json.read_text()) if done_json.is_file() else {}
+        if resume and done and (done["step"] >= tr.total or (done.get("progress", 0.0) >= 1.0
+                                                             and done.get("total_steps") == tr.total)) \
+                and (run_dir / f"{ph}.safetensors").is_file():
             load_weights(model.encoder if ph == "encoder" else model.flow, load_safetensors(run_dir / f"{ph}.safetensors"))
             report[ph] = {"phase": ph, "skipped": "already complete"}
             continue

@@ -127,3 +127,61 @@ def test_flow_phase_uses_the_runs_encoder_and_the_command_lines_flow(data, tmp_p
     assert FloseConfig.from_dict(saved).encoder == cfg.encoder
     model, c = load_model(run)
     assert c.flow.param == "edm"
+
+
+def test_lr_schedule_follows_the_progress_of_a_time_budget():
+    from flose.train import _lr_factor
+
+    total, warm = 1000, 10
+    assert _lr_factor(500, total, warm, "cosine") == pytest.approx(_lr_factor(500, total, warm, "cosine", progress=0.0))
+    assert _lr_factor(100, total, warm, "cosine", progress=1.0) == pytest.approx(0.01)  # the tail, 100 steps in
+    assert _lr_factor(100, total, warm, "cosine", progress=0.5) < _lr_factor(100, total, warm, "cosine")
+    assert _lr_factor(5, total, warm, "cosine", progress=0.9) == pytest.approx(0.6)  # warm-up stays step-based
+
+
+def test_max_minutes_anneals_a_long_schedule_and_the_stop_is_final(data, tmp_path):
+    import csv
+
+    first = tmp_path / "first"
+    train(_cfg(steps_encoder=1, steps_flow=1), data, "train_pbr", first, progress=False)
+    run = tmp_path / "run"
+    shutil.copytree(first / "cache", run / "cache")  # skip the data preparation
+    shutil.copytree(first / "features", run / "features")
+    cfg = _cfg(steps_encoder=100000, steps_flow=100000, warmup_steps=2)
+    rep = train(cfg, data, "train_pbr", run, phase="encoder", progress=False, max_minutes=0.15)
+    r = rep["encoder"]
+    assert r["stopped_by_budget"] and r["progress"] == 1.0 and 3 < r["steps"] < 100000
+    assert r["wall_s"] < 0.15 * 60 + 5
+    rows = list(csv.DictReader(open(run / "metrics_encoder.csv")))
+    lrs = [float(x["lr"]) for x in rows]
+    assert lrs[-1] < 0.05 * cfg.train.lr_encoder  # annealed to the schedule's tail, not stopped at its start
+    assert max(lrs) > 0.5 * cfg.train.lr_encoder
+    assert all(b <= a + 1e-12 for a, b in zip(lrs[2:], lrs[3:]))  # after warm-up it only goes down
+    again = train(cfg, data, "train_pbr", run, phase="encoder", progress=False, resume=True)
+    assert again["encoder"] == {"phase": "encoder", "skipped": "already complete"}
+
+
+def _ddp_budget_worker(rank, world, port, data, run, cfg):
+    os.environ.update(WORLD_SIZE=str(world), RANK=str(rank), LOCAL_RANK=str(rank), MASTER_ADDR="127.0.0.1",
+                      MASTER_PORT=str(port))
+    torch.set_num_threads(1)
+    train(cfg, data, "train_pbr", run, phase="flow", progress=False, device="cpu", max_minutes=0.1)
+    torch.distributed.destroy_process_group()
+
+
+def test_ddp_with_a_time_budget_stops_every_process_at_the_same_step(data, tmp_path):
+    import json
+
+    first = tmp_path / "first"
+    train(_cfg(steps_encoder=1, steps_flow=1), data, "train_pbr", first, progress=False)
+    run = tmp_path / "run"
+    shutil.copytree(first / "cache", run / "cache")
+    shutil.copytree(first / "features", run / "features")
+    cfg = _cfg(batch_size=4, micro_batch=2, steps_flow=100000, warmup_steps=1)
+    # processes that disagreed on when the budget ends would hang in the next all-reduce (the timeout fails it)
+    ctx = mp.spawn(_ddp_budget_worker, args=(2, _free_port(), data, run, cfg), nprocs=2, join=False)
+    deadline = __import__("time").time() + 120
+    while not ctx.join(timeout=1):
+        assert __import__("time").time() < deadline, "DDP run with --max-minutes did not finish"
+    st = json.loads((run / "train_state" / "flow.json").read_text())
+    assert st["progress"] == 1.0 and 1 < st["step"] < 100000
