@@ -24,7 +24,9 @@ class TrainConfig:
     batch_size: int = 8
     micro_batch: int = 8
     steps_encoder: int = 600
-    steps_flow: int = 1500
+    # cpu preset: 600 + 4000 steps at N = 128 take ~4 + ~46 min on one core of the 2-core dev machine; with
+    # ``--max-minutes 45`` the clock binds first (3278 flow steps, README "A model in 45 minutes")
+    steps_flow: int = 4000
     lr_encoder: float = 2e-3
     lr_flow: float = 1e-3
     weight_decay: float = 0.01
@@ -45,7 +47,7 @@ class FloseConfig:
     """Everything that defines a model: point counts, encoders, flow model, features, training."""
 
     preset: str = "cpu"
-    n_points: int = 256
+    n_points: int = 128  # cpu preset: what `flose demo` samples per hypothesis; 2.3x cheaper per step than 256
     query_points: int = 8192  # dense model-surface sample per object (QuerySet)
     eps_frac: float = 0.01  # overlap label threshold, fraction of the diameter (paper: 1 %)
     min_visib_fract: float = 0.1

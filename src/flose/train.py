@@ -127,9 +127,12 @@ class TrainData:
         cfg = self.cfg
         backend = None
         if cfg.use_appearance:
-            from flose.features.appearance import make_backend
+            from flose.features.appearance import make_backend, target_features
 
             backend = make_backend(cfg.appearance)
+            # S^Q and the PCA first (it is fitted on S^Q only): each target's features are then projected to
+            # F as soon as they are computed, so the raw G-wide features of the whole split never sit in RAM
+            self._appearance(backend)
         images = []
         for sc in self.ds.scene_ids(self.split):
             for im in self.ds.image_ids(self.split, sc):
@@ -141,7 +144,6 @@ class TrainData:
             from tqdm import tqdm
 
             it = tqdm(images, desc=f"lifting {self.split}", unit="img")
-        raw_feats = []
         for sc, im in it:
             gts = [g for g in self.ds.scene_gt(self.split, sc).get(im, []) if g.obj_id in self.query
                    and (g.visib_fract is None or g.visib_fract >= cfg.min_visib_fract)
@@ -155,22 +157,20 @@ class TrainData:
                 except FloseInputError:
                     continue  # too few valid depth pixels: not a useful training sample
                 if backend is not None:
-                    from flose.features.appearance import target_features
-
-                    raw_feats.append(target_features(backend, fr.rgb, fr.masks_visib[g.gt_id], tc.pixels))
+                    raw = target_features(backend, fr.rgb, fr.masks_visib[g.gt_id], tc.pixels)
+                    tc.features = self.pca.transform(raw).astype(np.float16)
                 self.instances.append(dict(scene_id=sc, im_id=im, gt_id=g.gt_id, obj_id=g.obj_id, R=g.R, t=g.t,
                                            val=_is_val(sc, im, cfg.train.val_fraction)))
                 self.clouds.append(tc)
-        if backend is not None:
-            self._appearance(backend, raw_feats)
         if self.clouds:
             self._save_cache(cache)
             # train on exactly what a restarted run will read back (float32 points, float16 features)
             self.instances, self.clouds = [], []
             self._load_cache(cache)
 
-    def _appearance(self, backend, raw_feats: list[np.ndarray]) -> None:
-        """Query features per object (multi-view, cached), PCA fitted on S^Q only, applied to S^Q and all S^T."""
+    def _appearance(self, backend) -> None:
+        """Query features per object (multi-view, cached), the PCA fitted on S^Q only and applied to S^Q
+        (``self.pca`` then projects every S^T, in ``_prepare``)."""
         from flose.features.appearance import PCAProjector, query_features
 
         feat_dir = self.run_dir / "features"
@@ -182,8 +182,6 @@ class TrainData:
         self.pca = pca
         for o, qs in self.query.items():
             qs.features = pca.transform(sq[o]).astype(np.float16)
-        for tc, f in zip(self.clouds, raw_feats):
-            tc.features = pca.transform(f).astype(np.float16)
 
     def _save_cache(self, path: Path) -> None:
         if not self.clouds:
