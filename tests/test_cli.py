@@ -78,3 +78,16 @@ def test_user_errors_are_one_line_without_traceback(tmp_path):
     assert len(lines) == 1 and lines[0].startswith("error: ")
     p = subprocess.run([sys.executable, "-m", "flose.cli", "check", str(tmp_path / "nope")], capture_output=True, text=True)
     assert p.returncode == 1 and "dataset folder not found" in p.stdout and "Traceback" not in p.stderr + p.stdout
+
+
+def test_train_refuses_too_few_points(tiny, tmp_path):
+    r = subprocess.run([sys.executable, "-m", "flose.cli", "train", "--dataset", str(tiny), "--split", "test",
+                        "--out", str(tmp_path / "run"), "--preset", "tiny", "--points", "8"],
+                       capture_output=True, text=True)
+    assert r.returncode == 2 and "--points 8" in r.stderr and "Traceback" not in r.stderr
+    assert not (tmp_path / "run").exists()
+
+
+def test_usage_errors_are_one_message_not_a_traceback():
+    r = subprocess.run([sys.executable, "-m", "flose.cli", "train"], capture_output=True, text=True)
+    assert r.returncode == 2 and "Missing option '--dataset'" in r.stderr and "Traceback" not in r.stderr

@@ -175,7 +175,7 @@ def train(
     kw = {"train": tr}
     if points is not None:
         if points < 16:
-            raise typer.BadParameter(f"--points {points}: use at least 16 points per sample")
+            raise FloseInputError(None, f"--points {points} is too few", "use at least 16 points per training sample")
         kw["n_points"] = points
     if appearance:
         kw["appearance"] = appearance
@@ -306,15 +306,31 @@ def main(argv: list[str] | None = None) -> int:
         print("interrupted", file=sys.stderr)
         return 130
     except Exception as exc:  # click usage errors
-        import click
-
-        if isinstance(exc, click.exceptions.ClickException):
+        usage, abort = _click_exception_types()
+        if isinstance(exc, usage):
             exc.show()
             return exc.exit_code
-        if isinstance(exc, click.exceptions.Abort):
+        if isinstance(exc, abort):
             return 1
         raise
     return 0
+
+
+def _click_exception_types() -> tuple[tuple[type, ...], tuple[type, ...]]:
+    """Usage-error and abort classes of click and of the copy of click that typer >= 0.24 carries
+    (``typer._click``: its exceptions are not click's, so both are caught)."""
+    import click.exceptions as ce
+
+    usage, abort = [ce.ClickException], [ce.Abort]
+    try:
+        import typer._click.exceptions as te
+
+        usage.append(te.ClickException)
+    except ImportError:  # older typer: click itself
+        pass
+    if hasattr(typer, "Abort"):
+        abort.append(typer.Abort)
+    return tuple(usage), tuple(abort)
 
 
 if __name__ == "__main__":
