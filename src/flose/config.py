@@ -47,7 +47,7 @@ class FloseConfig:
     """Everything that defines a model: point counts, encoders, flow model, features, training."""
 
     preset: str = "cpu"
-    n_points: int = 128  # cpu preset: what `flose demo` samples per hypothesis; 2.3x cheaper per step than 256
+    n_points: int = 128  # cpu preset: what `flose demo` samples per hypothesis; a training step 2.7x cheaper than at 256 (bench_train_step.py)
     query_points: int = 8192  # dense model-surface sample per object (QuerySet)
     eps_frac: float = 0.01  # overlap label threshold, fraction of the diameter (paper: 1 %)
     min_visib_fract: float = 0.1
