@@ -3,6 +3,7 @@
 import os
 import shutil
 import socket
+import time
 from dataclasses import replace
 
 import pytest
@@ -86,11 +87,11 @@ def _free_port():
         return s.getsockname()[1]
 
 
-def _ddp_worker(rank, world, port, data, run, cfg):
+def _ddp_worker(rank, world, port, data, run, cfg, max_minutes=None):
     os.environ.update(WORLD_SIZE=str(world), RANK=str(rank), LOCAL_RANK=str(rank), MASTER_ADDR="127.0.0.1",
                       MASTER_PORT=str(port))
     torch.set_num_threads(1)
-    train(cfg, data, "train_pbr", run, phase="flow", progress=False, device="cpu")
+    train(cfg, data, "train_pbr", run, phase="flow", progress=False, device="cpu", max_minutes=max_minutes)
     torch.distributed.destroy_process_group()
 
 
@@ -161,14 +162,6 @@ def test_max_minutes_anneals_a_long_schedule_and_the_stop_is_final(data, tmp_pat
     assert again["encoder"] == {"phase": "encoder", "skipped": "already complete"}
 
 
-def _ddp_budget_worker(rank, world, port, data, run, cfg):
-    os.environ.update(WORLD_SIZE=str(world), RANK=str(rank), LOCAL_RANK=str(rank), MASTER_ADDR="127.0.0.1",
-                      MASTER_PORT=str(port))
-    torch.set_num_threads(1)
-    train(cfg, data, "train_pbr", run, phase="flow", progress=False, device="cpu", max_minutes=0.1)
-    torch.distributed.destroy_process_group()
-
-
 def test_ddp_with_a_time_budget_stops_every_process_at_the_same_step(data, tmp_path):
     import json
 
@@ -179,9 +172,12 @@ def test_ddp_with_a_time_budget_stops_every_process_at_the_same_step(data, tmp_p
     shutil.copytree(first / "features", run / "features")
     cfg = _cfg(batch_size=4, micro_batch=2, steps_flow=100000, warmup_steps=1)
     # processes that disagreed on when the budget ends would hang in the next all-reduce (the timeout fails it)
-    ctx = mp.spawn(_ddp_budget_worker, args=(2, _free_port(), data, run, cfg), nprocs=2, join=False)
-    deadline = __import__("time").time() + 120
+    ctx = mp.spawn(_ddp_worker, args=(2, _free_port(), data, run, cfg, 0.1), nprocs=2, join=False)
+    deadline = time.time() + 120
     while not ctx.join(timeout=1):
-        assert __import__("time").time() < deadline, "DDP run with --max-minutes did not finish"
+        if time.time() > deadline:
+            for proc in ctx.processes:
+                proc.terminate()
+            pytest.fail("DDP run with --max-minutes did not finish (the processes disagreed on when to stop)")
     st = json.loads((run / "train_state" / "flow.json").read_text())
     assert st["progress"] == 1.0 and 1 < st["step"] < 100000
