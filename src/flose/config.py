@@ -24,8 +24,9 @@ class TrainConfig:
     batch_size: int = 8
     micro_batch: int = 8
     steps_encoder: int = 600
-    # cpu preset: 600 + 4000 steps at N = 128 take ~4 + ~46 min on one core of the 2-core dev machine; with
-    # ``--max-minutes 45`` the clock binds first (3278 flow steps, README "A model in 45 minutes")
+    # cpu preset: 600 + 4000 steps at N = 128 take ~4 + ~47 min on one core of the 2-core dev machine (0.42 / 0.70 s
+    # per step in the 45-minute runs); with ``--max-minutes 45`` the clock binds first (3005-3278 flow steps,
+    # README "A useful model in 45 minutes")
     steps_flow: int = 4000
     lr_encoder: float = 2e-3
     lr_flow: float = 1e-3

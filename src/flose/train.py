@@ -397,10 +397,6 @@ class Trainer:
             p = max(p, self.p0 + (1.0 - self.p0) * self._t_call / self.budget_s)
         return min(1.0, p)
 
-    def _tick(self, t_start: float) -> None:
-        """Update the wall time of this run (all processes agree on the largest, so they share one learning rate)."""
-        self._t_call = _agree_max(time.perf_counter() - t_start, self.device, self.world)
-
     def export(self) -> Path:
         """Final (EMA) weights of the phase -> RUN_DIR/<encoder|flow>.safetensors."""
         path = self.run_dir / f"{self.phase}.safetensors"
@@ -516,7 +512,8 @@ class Trainer:
                     self.save_checkpoint()
                     last_ckpt = time.perf_counter()
                 if self.budget_s is not None:
-                    self._tick(t_start)
+                    # every process takes the slowest one's clock: one learning rate, one stopping step
+                    self._t_call = _agree_max(time.perf_counter() - t_start, self.device, self.world)
                     if self.step < self.total and self.done_fraction() >= 1.0:
                         stopped_by_budget = True
                         break
