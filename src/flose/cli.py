@@ -151,6 +151,8 @@ def train(
     appearance: Optional[str] = typer.Option(None, "--appearance", help="appearance backend spec (xfeat, rgb, dinov2:/path, ...)"),
     no_appearance: bool = typer.Option(False, "--no-appearance", help="ablation: overlap features only"),
     no_overlap: bool = typer.Option(False, "--no-overlap", help="ablation: appearance features only"),
+    match_weight: Optional[float] = typer.Option(None, "--match-weight", help="weight of the encoder's correspondence "
+                                                 "(InfoNCE) term next to the overlap BCE; 0 = the paper's BCE only"),
     seed: Optional[int] = typer.Option(None, "--seed"),
     threads: Optional[int] = typer.Option(None, "--threads", help="torch CPU threads (1 is fastest on a busy machine)"),
     stop_at_step: Optional[int] = typer.Option(None, "--stop-at-step", help="stop the phase after this optimiser step "
@@ -183,6 +185,10 @@ def train(
         kw["use_appearance"] = False
     if no_overlap:
         kw["use_overlap"] = False
+    if match_weight is not None:
+        if match_weight < 0:
+            raise FloseInputError(None, f"--match-weight {match_weight} is negative", "use 0 (off) or a positive weight")
+        kw["encoder"] = replace(cfg.encoder, match_weight=match_weight)
     cfg = replace(cfg, **kw)
     # on --resume the run's saved config wins, except explicit schedule lengths (continue a finished run longer)
     resume_steps = {k: v for k, v in (("steps_encoder", steps_encoder), ("steps_flow", steps_flow)) if v is not None}

@@ -41,6 +41,8 @@ class TrainConfig:
     val_every: int = 200
     val_fraction: float = 0.1
     seed: int = 0
+    # with --max-minutes and both phases: the encoder's share of the minutes left after data preparation
+    encoder_budget_share: float = 0.3
 
 
 @dataclass(frozen=True)

@@ -13,7 +13,7 @@ from torch import nn
 
 from flose.config import FloseConfig
 from flose.data.samples import PointSample
-from flose.features.overlap import OverlapEncoder, overlap_loss
+from flose.features.overlap import OverlapEncoder, correspondence_loss, overlap_loss
 from flose.flow.cfm import cfm_loss, euler_sample, loss_weight, noise_like, sample_time
 from flose.flow.dit import FlowCondition, FlowDiT
 from flose.flow.encoding import fuse_features
@@ -54,8 +54,17 @@ class FloseModel(nn.Module):
         out = self.encoder(batch["q"], batch["q_nrm"], batch["t"], batch["t_nrm"])
         logits = torch.cat([out["logit_q"], out["logit_t"]], 1)
         labels = torch.cat([batch["y_q"], batch["y_t"]], 1)
-        loss = overlap_loss(logits.float(), labels)
-        return loss, {"loss": float(loss.detach()), "logits": logits.detach(), "labels": labels}
+        bce = overlap_loss(logits.float(), labels)
+        parts = {"loss_bce": float(bce.detach())}
+        loss = bce
+        ec = self.cfg.encoder
+        if ec.match_weight > 0:
+            match = correspondence_loss(out["o_q"], out["o_t"], batch["q"], batch["t_r"], batch["y_q"], batch["y_t"],
+                                        sigma=ec.match_sigma, temperature=ec.match_temperature)
+            loss = bce + ec.match_weight * match
+            parts["loss_match"] = float(match.detach())
+        return loss, {"loss": float(loss.detach()), **parts, "logits": logits.detach(), "labels": labels,
+                      "o_q": out["o_q"].detach(), "o_t": out["o_t"].detach()}
 
     # ---- conditioning
     def features(self, batch: dict, grad: bool = False) -> torch.Tensor:

@@ -449,7 +449,7 @@ class Trainer:
     @torch.no_grad()
     def validate(self, n: int = 64) -> dict:
         """Encoder: overlap precision/recall/F1 on held-out images; flow: the CFM loss there (fixed draws)."""
-        from flose.features.overlap import overlap_f1
+        from flose.features.overlap import match_recall, overlap_f1
 
         if not self.data.val_idx:
             return {}
@@ -458,7 +458,9 @@ class Trainer:
         if self.phase == "encoder":
             _, parts = self.model.overlap_loss(batch)
             m = overlap_f1(parts["logits"], parts["labels"])
-            return {"val_" + k: float(v) for k, v in m.items()} | {"val_loss": parts["loss"]}
+            m["match10"] = match_recall(parts["o_q"], parts["o_t"], batch["q"], batch["t_r"], batch["y_t"], 0.1)
+            extra = {"val_loss_match": parts["loss_match"]} if "loss_match" in parts else {}
+            return {"val_" + k: float(v) for k, v in m.items()} | {"val_loss": parts["loss"]} | extra
         _, parts = self.model.flow_loss(batch)
         return {"val_loss": parts["loss"]}
 
@@ -498,7 +500,8 @@ class Trainer:
                 if fh is not None and (self.step % tc.log_every == 0 or self.step == self.total or "val_loss" in logs):
                     row = {"step": self.step, "elapsed_s": round(self.elapsed, 3), **logs}
                     if writer is None:
-                        keys = ["step", "elapsed_s", "loss", "grad_norm", "lr", "val_loss", "val_precision", "val_recall", "val_f1"]
+                        keys = ["step", "elapsed_s", "loss", "grad_norm", "lr", "val_loss", "val_precision", "val_recall", "val_f1",
+                                *(["val_match10"] if self.phase == "encoder" else [])]
                         keys += [k for k in row if k not in keys]
                         writer = csv.DictWriter(fh, fieldnames=keys, extrasaction="ignore")
                         if new_file:
@@ -634,10 +637,12 @@ def train(cfg: FloseConfig, dataset: str | Path, split: str, run_dir: str | Path
                                               "dataset": str(Path(dataset).resolve()), "split": split,
                                               "train_instances": len(data.train_idx), "val_instances": len(data.val_idx)})
     phases = [phase] if phase else list(PHASES)
-    # --max-minutes counts from the start of this call (data preparation included); the encoder gets 30 % of
-    # what is left after the preparation, the flow everything that is left when the encoder is done (an
-    # encoder that finishes early hands its minutes on)
-    share = {"encoder": 0.3, "flow": 1.0} if len(phases) == 2 else {phases[0]: 1.0}
+    # --max-minutes counts from the start of this call (data preparation included); the encoder gets
+    # ``encoder_budget_share`` of what is left after the preparation, the flow everything that is left when the
+    # encoder is done (an encoder that finishes early hands its minutes on)
+    if not 0.0 < cfg.train.encoder_budget_share < 1.0:
+        raise ValueError(f"encoder_budget_share must be in (0, 1), got {cfg.train.encoder_budget_share}")
+    share = {"encoder": cfg.train.encoder_budget_share, "flow": 1.0} if len(phases) == 2 else {phases[0]: 1.0}
     for ph in phases:
         if ph not in PHASES:
             raise FloseInputError(None, f"unknown phase {ph!r}", "use --phase encoder or --phase flow")

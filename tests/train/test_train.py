@@ -47,6 +47,31 @@ def test_train_writes_a_usable_run_dir(data, tmp_path):
     _same({k: v for k, v in model.encoder.state_dict().items()}, enc)
 
 
+def test_encoder_correspondence_term_is_trained_logged_and_validated(data, tmp_path):
+    """--match-weight adds the InfoNCE term to phase 1: loss = BCE + w * match, both logged (the held-out
+    match10 column is in the log's header; this tiny set has no held-out images to fill it)."""
+    import csv
+
+    from flose.model import FloseModel
+
+    base = _cfg()
+    cfg = replace(base, encoder=replace(base.encoder, match_weight=0.5))
+    run = tmp_path / "run"
+    train(cfg, data, "train_pbr", run, phase="encoder", progress=False)
+    rows = list(csv.DictReader(open(run / "metrics_encoder.csv")))
+    r = rows[-1]
+    assert abs(float(r["loss"]) - (float(r["loss_bce"]) + 0.5 * float(r["loss_match"]))) < 1e-4 * float(r["loss"])
+    assert "val_match10" in rows[0]
+    # without the term the loss is the BCE alone (the paper)
+    from flose.train import TrainData
+
+    b = TrainData(cfg, data, "train_pbr", run, progress=False).batch("encoder", 0, range(2), "cpu")
+    torch.manual_seed(0)
+    m = FloseModel(base).eval()
+    loss, parts = m.overlap_loss(b)
+    assert "loss_match" not in parts and loss.item() == parts["loss_bce"]
+
+
 def test_resume_gives_the_same_weights(data, tmp_path):
     cfg = _cfg(steps_encoder=4, steps_flow=4)
     a, b = tmp_path / "a", tmp_path / "b"

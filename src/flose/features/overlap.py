@@ -135,6 +135,13 @@ class OverlapEncoderConfig:
     cross_mode: Literal["joint", "cross"] = "cross"  # cross: Q<->T attention only; joint: over Q+T
     side_embed_std: float = 1.0  # init std of the learned Q/T embedding added in cross-cloud blocks
     head_hidden: int = 16
+    # phase-1 correspondence term (not in the paper, 0 = the paper's BCE only): weight of an InfoNCE loss that
+    # makes O of a target point match O of the query points at its true model position (soft targets
+    # exp(-d^2 / 2 sigma^2), d in diameters; cosine similarity / temperature), so that O carries
+    # correspondence, not only overlap, into the flow's conditioning
+    match_weight: float = 0.0
+    match_sigma: float = 0.05
+    match_temperature: float = 0.1
     cpe_zero_init: bool = True  # start the xCPE branch at zero (its LayerNorm gain = 0); see module doc
 
     @property
@@ -860,6 +867,48 @@ def overlap_loss(
     elif pos_weight is not None:
         pw = torch.as_tensor(float(pos_weight), dtype=logits.dtype, device=logits.device)
     return F.binary_cross_entropy_with_logits(logits.float(), labels.float(), pos_weight=pw)
+
+
+def correspondence_loss(
+    o_q: torch.Tensor, o_t: torch.Tensor, q: torch.Tensor, t_r: torch.Tensor,
+    y_q: torch.Tensor, y_t: torch.Tensor, sigma: float = 0.05, temperature: float = 0.1,
+) -> torch.Tensor:
+    """Symmetric soft InfoNCE between the features of Q and T at their true correspondences.
+
+    o_q (B, Nq, F), o_t (B, Nt, F): encoder features; q (B, Nq, 3) query points and t_r (B, Nt, 3) the target
+    points at their true position in the same (normalised, diameter = 1) query frame; y_q, y_t (B, N*) overlap
+    labels. For each overlapping target point the target distribution over the query points is
+    softmax(-d^2 / 2 sigma^2) of its distances to them, the prediction softmax(cos(o_t, o_q) / temperature);
+    the loss is the cross-entropy between them, averaged over overlapping points, and the same from the query
+    side. Points without overlap have no true partner and add nothing. Returns a scalar (0 without overlap).
+    """
+    fq = F.normalize(o_q.float(), dim=-1)
+    ft = F.normalize(o_t.float(), dim=-1)
+    logits = ft @ fq.transpose(1, 2) / temperature  # (B, Nt, Nq)
+    d2 = torch.cdist(t_r.float(), q.float()).square()
+    target = torch.softmax(-d2 / (2 * sigma**2), dim=-1)
+    ce_t = -(target * torch.log_softmax(logits, dim=-1)).sum(-1)  # (B, Nt)
+    target_q = torch.softmax(-d2.transpose(1, 2) / (2 * sigma**2), dim=-1)  # over the target points
+    ce_q = -(target_q * torch.log_softmax(logits.transpose(1, 2), dim=-1)).sum(-1)  # (B, Nq)
+    mt, mq = y_t > 0.5, y_q > 0.5
+    n = mt.sum() + mq.sum()
+    if n == 0:
+        return logits.sum() * 0.0
+    return (ce_t[mt].sum() + ce_q[mq].sum()) / n
+
+
+@torch.no_grad()
+def match_recall(o_q: torch.Tensor, o_t: torch.Tensor, q: torch.Tensor, t_r: torch.Tensor, y_t: torch.Tensor,
+                 tau: float = 0.1) -> float:
+    """Share of the overlapping target points whose most similar query feature (cosine) lies within ``tau``
+    diameters of the point's true position t_r: how much correspondence the features carry (shapes as in
+    :func:`correspondence_loss`)."""
+    sim = F.normalize(o_t.float(), dim=-1) @ F.normalize(o_q.float(), dim=-1).transpose(1, 2)
+    j = sim.argmax(-1)
+    pred = torch.gather(q.float(), 1, j[..., None].expand(-1, -1, 3))
+    ok = (pred - t_r.float()).norm(dim=-1) < tau
+    m = y_t > 0.5
+    return float(ok[m].float().mean()) if m.any() else 0.0
 
 
 @torch.no_grad()
