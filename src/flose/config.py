@@ -23,10 +23,10 @@ class TrainConfig:
 
     batch_size: int = 8
     micro_batch: int = 8
-    steps_encoder: int = 600
-    # cpu preset: 600 + 4000 steps at N = 128 take ~4 + ~47 min on one core of the 2-core dev machine (0.42 / 0.70 s
-    # per step in the 45-minute runs); with ``--max-minutes 45`` the clock binds first (3005-3278 flow steps,
-    # README "A useful model in 45 minutes")
+    # cpu preset: 2400 + 4000 steps at N = 128 take ~17-19 + ~44 min on one core of the 2-core dev machine (0.42-0.46 /
+    # 0.66 s per step in the 45-minute runs); with ``--max-minutes 45`` the clock binds first in the flow phase
+    # (README "A useful model in 45 minutes")
+    steps_encoder: int = 2400
     steps_flow: int = 4000
     lr_encoder: float = 2e-3
     lr_flow: float = 1e-3
@@ -41,8 +41,9 @@ class TrainConfig:
     val_every: int = 200
     val_fraction: float = 0.1
     seed: int = 0
-    # with --max-minutes and both phases: the encoder's share of the minutes left after data preparation
-    encoder_budget_share: float = 0.3
+    # with --max-minutes and both phases: the encoder's share of the minutes left after data preparation (cpu
+    # preset: 0.45, ~19 of 45 minutes, as its correspondence term keeps improving to ~2400 steps)
+    encoder_budget_share: float = 0.45
 
 
 @dataclass(frozen=True)
@@ -60,7 +61,8 @@ class FloseConfig:
     use_overlap: bool = True
     use_appearance: bool = True
     feat_dim: int = 64
-    encoder: OverlapEncoderConfig = field(default_factory=lambda: OverlapEncoderConfig.preset("cpu"))
+    # cpu preset: the encoder is also trained for correspondence (match_weight 1; README "Correspondence term")
+    encoder: OverlapEncoderConfig = field(default_factory=lambda: OverlapEncoderConfig.preset("cpu").replace(match_weight=1.0))
     flow: DiTConfig = field(default_factory=lambda: DiTConfig.preset("cpu"))
     train: TrainConfig = field(default_factory=TrainConfig)
 
@@ -73,7 +75,8 @@ class FloseConfig:
                 preset="paper", n_points=2048, appearance="dinov2:giant", appearance_views=42,
                 encoder=OverlapEncoderConfig.preset("paper"), flow=DiTConfig.preset("paper"),
                 train=TrainConfig(batch_size=384, micro_batch=32, steps_encoder=20000, steps_flow=40000,
-                                  lr_encoder=1e-3, lr_flow=1e-4, warmup_steps=1000, checkpoint_minutes=10.0))
+                                  lr_encoder=1e-3, lr_flow=1e-4, warmup_steps=1000, checkpoint_minutes=10.0,
+                                  encoder_budget_share=0.3))
         elif name == "tiny":  # tests: seconds per step on a laptop
             cfg = FloseConfig(
                 preset="tiny", n_points=64, query_points=1024, appearance="rgb", appearance_views=4,

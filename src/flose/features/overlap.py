@@ -880,7 +880,9 @@ def correspondence_loss(
     labels. For each overlapping target point the target distribution over the query points is
     softmax(-d^2 / 2 sigma^2) of its distances to them, the prediction softmax(cos(o_t, o_q) / temperature);
     the loss is the cross-entropy between them, averaged over overlapping points, and the same from the query
-    side. Points without overlap have no true partner and add nothing. Returns a scalar (0 without overlap).
+    side. Points without overlap have no true partner: they add no term of their own and only compete as
+    negatives in the others' softmax. Returns a scalar (0 without overlap). Not in the paper (its phase 1 is the
+    BCE alone); the cpu preset adds it with weight 1 (``OverlapEncoderConfig.match_weight``).
     """
     fq = F.normalize(o_q.float(), dim=-1)
     ft = F.normalize(o_t.float(), dim=-1)
