@@ -88,6 +88,14 @@ def test_train_refuses_too_few_points(tiny, tmp_path):
     assert not (tmp_path / "run").exists()
 
 
+def test_train_refuses_a_negative_match_weight(tiny, tmp_path):
+    r = subprocess.run([sys.executable, "-m", "flose.cli", "train", "--dataset", str(tiny), "--split", "test",
+                        "--out", str(tmp_path / "run"), "--preset", "tiny", "--match-weight", "-1"],
+                       capture_output=True, text=True)
+    assert r.returncode == 2 and "--match-weight -1" in r.stderr and "Traceback" not in r.stderr
+    assert not (tmp_path / "run").exists()
+
+
 def test_usage_errors_are_one_message_not_a_traceback():
     r = subprocess.run([sys.executable, "-m", "flose.cli", "train"], capture_output=True, text=True)
     assert r.returncode == 2 and "Missing option '--dataset'" in r.stderr and "Traceback" not in r.stderr
