@@ -25,9 +25,8 @@ import time
 from pathlib import Path
 
 import torch
-import torch.nn.functional as Fn
 
-from flose.features.overlap import overlap_f1
+from flose.features.overlap import feature_partners, overlap_f1
 from flose.train import TrainData, load_model
 
 TAUS = (0.005, 0.01, 0.02, 0.03, 0.05, 0.10)
@@ -40,10 +39,7 @@ def _err_stats(err: torch.Tensor) -> dict:
 
 def feature_match(batch: dict, f_q: torch.Tensor, f_t: torch.Tensor) -> dict:
     """Nearest query point in feature space (cosine) for each target point, error vs T^r in diameters."""
-    sim = Fn.normalize(f_t.float(), dim=-1) @ Fn.normalize(f_q.float(), dim=-1).transpose(1, 2)  # (B, N, N)
-    j = sim.argmax(-1)
-    pred = torch.gather(batch["q"], 1, j[..., None].expand(-1, -1, 3))
-    return _err_stats((pred - batch["t_r"]).norm(dim=-1))
+    return _err_stats((feature_partners(f_q, f_t, batch["q"]) - batch["t_r"]).norm(dim=-1))
 
 
 def evaluate(model, data, n: int, steps: list[int], val: bool) -> dict:

@@ -80,19 +80,12 @@ def test_user_errors_are_one_line_without_traceback(tmp_path):
     assert p.returncode == 1 and "dataset folder not found" in p.stdout and "Traceback" not in p.stderr + p.stdout
 
 
-def test_train_refuses_too_few_points(tiny, tmp_path):
+@pytest.mark.parametrize("flag,value", [("--points", "8"), ("--match-weight", "-1")])
+def test_train_refuses_bad_settings_in_one_line(tiny, tmp_path, flag, value):
     r = subprocess.run([sys.executable, "-m", "flose.cli", "train", "--dataset", str(tiny), "--split", "test",
-                        "--out", str(tmp_path / "run"), "--preset", "tiny", "--points", "8"],
+                        "--out", str(tmp_path / "run"), "--preset", "tiny", flag, value],
                        capture_output=True, text=True)
-    assert r.returncode == 2 and "--points 8" in r.stderr and "Traceback" not in r.stderr
-    assert not (tmp_path / "run").exists()
-
-
-def test_train_refuses_a_negative_match_weight(tiny, tmp_path):
-    r = subprocess.run([sys.executable, "-m", "flose.cli", "train", "--dataset", str(tiny), "--split", "test",
-                        "--out", str(tmp_path / "run"), "--preset", "tiny", "--match-weight", "-1"],
-                       capture_output=True, text=True)
-    assert r.returncode == 2 and "--match-weight -1" in r.stderr and "Traceback" not in r.stderr
+    assert r.returncode == 2 and f"{flag} {value}" in r.stderr and "Traceback" not in r.stderr
     assert not (tmp_path / "run").exists()
 
 

@@ -47,7 +47,7 @@ def test_train_writes_a_usable_run_dir(data, tmp_path):
     _same({k: v for k, v in model.encoder.state_dict().items()}, enc)
 
 
-def test_encoder_correspondence_term_is_trained_logged_and_validated(data, tmp_path):
+def test_encoder_correspondence_term_is_trained_and_logged(data, tmp_path):
     """--match-weight adds the InfoNCE term to phase 1: loss = BCE + w * match, both logged (the held-out
     match10 column is in the log's header; this tiny set has no held-out images to fill it)."""
     import csv

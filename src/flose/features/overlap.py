@@ -900,15 +900,20 @@ def correspondence_loss(
 
 
 @torch.no_grad()
+def feature_partners(f_q: torch.Tensor, f_t: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
+    """For each target point the query point with the most similar feature (cosine): (B, Nt, 3) from
+    f_q (B, Nq, F), f_t (B, Nt, F), q (B, Nq, 3)."""
+    sim = F.normalize(f_t.float(), dim=-1) @ F.normalize(f_q.float(), dim=-1).transpose(1, 2)
+    return torch.gather(q.float(), 1, sim.argmax(-1)[..., None].expand(-1, -1, 3))
+
+
+@torch.no_grad()
 def match_recall(o_q: torch.Tensor, o_t: torch.Tensor, q: torch.Tensor, t_r: torch.Tensor, y_t: torch.Tensor,
                  tau: float = 0.1) -> float:
     """Share of the overlapping target points whose most similar query feature (cosine) lies within ``tau``
     diameters of the point's true position t_r: how much correspondence the features carry (shapes as in
     :func:`correspondence_loss`)."""
-    sim = F.normalize(o_t.float(), dim=-1) @ F.normalize(o_q.float(), dim=-1).transpose(1, 2)
-    j = sim.argmax(-1)
-    pred = torch.gather(q.float(), 1, j[..., None].expand(-1, -1, 3))
-    ok = (pred - t_r.float()).norm(dim=-1) < tau
+    ok = (feature_partners(o_q, o_t, q) - t_r.float()).norm(dim=-1) < tau
     m = y_t > 0.5
     return float(ok[m].float().mean()) if m.any() else 0.0
 
