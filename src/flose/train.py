@@ -446,6 +446,13 @@ class Trainer:
         logs["lr"] = self.opt.param_groups[0]["lr"]
         return logs
 
+    def val_keys(self) -> list[str]:
+        """The keys :meth:`validate` returns for this phase (the metrics CSV's header: its first row has none)."""
+        if self.phase == "flow":
+            return ["val_loss"]
+        keys = ["val_loss", "val_precision", "val_recall", "val_f1", "val_accuracy", "val_match10"]
+        return keys + (["val_loss_match"] if self.cfg.encoder.match_weight > 0 else [])
+
     @torch.no_grad()
     def validate(self, n: int = 64) -> dict:
         """Encoder: overlap precision/recall/F1 on held-out images; flow: the CFM loss there (fixed draws)."""
@@ -500,9 +507,12 @@ class Trainer:
                 if fh is not None and (self.step % tc.log_every == 0 or self.step == self.total or "val_loss" in logs):
                     row = {"step": self.step, "elapsed_s": round(self.elapsed, 3), **logs}
                     if writer is None:
-                        keys = ["step", "elapsed_s", "loss", "grad_norm", "lr", "val_loss", "val_precision", "val_recall", "val_f1",
-                                *(["val_match10"] if self.phase == "encoder" else [])]
-                        keys += [k for k in row if k not in keys]
+                        if new_file:
+                            keys = ["step", "elapsed_s", "loss", "grad_norm", "lr", *self.val_keys()]
+                            keys += [k for k in row if k not in keys]
+                        else:  # appending (resume): the file's own header, whatever version wrote it
+                            with open(self.metrics_path, newline="") as f:
+                                keys = next(csv.reader(f), None) or list(row)
                         writer = csv.DictWriter(fh, fieldnames=keys, extrasaction="ignore")
                         if new_file:
                             writer.writeheader()

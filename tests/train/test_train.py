@@ -61,12 +61,11 @@ def test_encoder_correspondence_term_is_trained_and_logged(data, tmp_path):
     rows = list(csv.DictReader(open(run / "metrics_encoder.csv")))
     r = rows[-1]
     assert abs(float(r["loss"]) - (float(r["loss_bce"]) + 0.5 * float(r["loss_match"]))) < 1e-4 * float(r["loss"])
-    assert "val_match10" in rows[0]
+    assert "val_match10" in rows[0] and "val_loss_match" in rows[0]
     # without the term the loss is the BCE alone (the paper)
     from flose.train import TrainData
 
     b = TrainData(cfg, data, "train_pbr", run, progress=False).batch("encoder", 0, range(2), "cpu")
-    torch.manual_seed(0)
     m = FloseModel(base).eval()
     loss, parts = m.overlap_loss(b)
     assert "loss_match" not in parts and loss.item() == parts["loss_bce"]
@@ -80,11 +79,23 @@ def test_resume_gives_the_same_weights(data, tmp_path):
     shutil.copytree(a / "features", b / "features")
     train(cfg, data, "train_pbr", b, phase="encoder", progress=False, stop_at_step=2)
     half = load_safetensors(b / "encoder.safetensors")
+    # a log written by another version (other column order): the resumed rows must follow its header
+    import csv
+
+    log = b / "metrics_encoder.csv"
+    old_rows = list(csv.DictReader(open(log)))
+    cols = list(reversed(list(old_rows[0])))
+    with open(log, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=cols)
+        w.writeheader()
+        w.writerows(old_rows)
     train(cfg, data, "train_pbr", b, phase="encoder", progress=False, resume=True)
     wa, wb = load_safetensors(a / "encoder.safetensors"), load_safetensors(b / "encoder.safetensors")
     _same(wa, wb, tol=1e-6)
     with pytest.raises(AssertionError):
         _same(wa, half, tol=1e-6)  # the interrupted state really was different
+    rows = list(csv.DictReader(open(log)))
+    assert [int(r["step"]) for r in rows] == [1, 2, 3, 4] and all(0 < float(r["lr"]) < 1 for r in rows)
 
 
 def test_resume_with_longer_schedule_continues_a_finished_run(data, tmp_path):
