@@ -330,3 +330,23 @@ def test_turned_poses_keep_the_centre_and_turn_by_180_degrees():
     R2s = [turned_poses(R1, t1, c, V)[k] for k, (R1, t1) in enumerate(turned_poses(R, t, c, V))]
     for R2, t2 in R2s:  # turning twice about the same axis is the identity
         assert np.allclose(R2, R) and np.allclose(t2, t)
+
+
+def test_depth_plus_appearance_selection(setup, tmp_path):
+    """select='depth+appearance': the pose is still right with the oracle flow, its appearance agreement is
+    reported next to the depth check (the score stays the depth check); a checkpoint without appearance features
+    is refused in one line."""
+    data, run = setup
+    ds, gt, req = _largest_request(data)
+    est = OracleFlowEstimator(run, steps=1, gt=gt, outlier_fraction=0.0, hypotheses=2, select="depth+appearance", refine=1)
+    (e,) = est.estimate([req])
+    assert e.ok and _mssd_over_diameter(ds, gt, req, e) < 0.05
+    assert -1.0 <= e.appearance <= 1.0 and e.appearance > 0.5  # features agree under the right pose
+    assert e.score == pytest.approx(e.check) and e.to_json()["appearance_check"] == pytest.approx(e.appearance)
+    assert not np.isfinite(OracleFlowEstimator(run, steps=1, gt=gt, select="depth").estimate([req])[0].appearance)
+    noapp = tmp_path / "noapp"
+    shutil.copytree(run, noapp)
+    cfg = json.loads((noapp / "config.json").read_text())
+    (noapp / "config.json").write_text(json.dumps({**cfg, "use_appearance": False}))
+    with pytest.raises(FloseInputError, match="appearance"):
+        PoseEstimator(noapp, select="depth+appearance")

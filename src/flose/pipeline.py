@@ -41,6 +41,10 @@ from flose.registration import solve_pose_batch
 from flose.registration.types import ModelIndex, PoseResult, SolverParams
 
 STAGES = ("lift", "appearance", "encoder", "flow", "solver", "verify")
+#: Hypothesis selections of :class:`PoseEstimator` (``select=``).
+SELECTS = ("fitness", "depth", "depth+appearance")
+#: observed points (inside the mask, evenly strided) the appearance agreement averages over (select="depth+appearance")
+APPEARANCE_POINTS = 1024
 #: target points (inside the mask) of the dense refinement (``refine``); measured 1024 ~ 2048 in AR
 REFINE_POINTS = 1024
 #: ICP of the dense refinement: point-to-plane converges in ~10-30 iterations from a near pose; the cap stops
@@ -88,7 +92,7 @@ class PoseEstimate:
     """The typed output: model -> camera pose in mm and what the pipeline saw.
 
     R (3,3), t (3,) mm; score in [0, 1]: the confidence of the selection criterion x the detection score (with
-    ``select="depth"`` the depth consistency of the final pose, ``check``; else the inlier ratio of the final
+    ``select="depth"`` or ``"depth+appearance"`` the depth consistency of the final pose, ``check``; else the inlier ratio of the final
     pose against the flow's correspondences); ok False when no
     pose could be computed (``message`` says why; R, t are then a centroid fallback). times: seconds per stage
     (:data:`STAGES`) for this object (batched stages split evenly) and ``total``.
@@ -107,13 +111,15 @@ class PoseEstimate:
     T_mm: np.ndarray
     T_hat_mm: np.ndarray
     key: object = None
-    check: float = float("nan")  # depth consistency of the final pose (select="depth"), else nan
+    check: float = float("nan")  # depth consistency of the final pose (select="depth..."), else nan
+    appearance: float = float("nan")  # appearance agreement of the final pose (select="depth+appearance"), else nan
 
     def to_json(self) -> dict:
         return {"obj_id": int(self.obj_id), "R": np.asarray(self.R).reshape(9).tolist(),
                 "t": np.asarray(self.t).reshape(3).tolist(), "score": float(self.score), "ok": bool(self.ok),
                 "message": self.message, "inlier_ratio": float(self.inlier_ratio), "fitness": float(self.fitness),
                 "depth_check": None if not np.isfinite(self.check) else float(self.check),
+                "appearance_check": None if not np.isfinite(self.appearance) else float(self.appearance),
                 "times_s": {k: float(v) for k, v in self.times.items()}, "units": "mm, model->camera, R row-major"}
 
 
@@ -155,8 +161,11 @@ class PoseEstimator:
     (:data:`DEFAULT_CHECKPOINT`). steps: Euler steps K. solver: a :func:`flose.registration.solve_pose`
     method (``ransac+icp`` default). params: solver settings (paper defaults, mm). hypotheses: flow samples
     per object (different noise). select: how the best of several hypotheses is picked: ``"fitness"`` (ICP
-    fitness, the paper's criterion) or ``"depth"`` (:func:`flose.registration.verify.depth_consistency`: the
-    rendered model against the observed depth, ties broken by fitness; beyond the paper).
+    fitness, the paper's criterion), ``"depth"`` (:func:`flose.registration.verify.depth_consistency`: the
+    rendered model against the observed depth, ties broken by fitness; beyond the paper) or ``"depth+appearance"``
+    (the depth score plus :data:`~flose.registration.verify.APPEARANCE_WEIGHT` times
+    :func:`~flose.registration.verify.appearance_agreement`, which tells apart poses that put the surface in the
+    same place but the texture elsewhere; needs a checkpoint with appearance features).
     points: target and query points N per flow sample (None: the N the checkpoint was trained with). Fewer
     points make every flow step cheaper (attention ~N^2, the rest ~N); the packaged checkpoint (trained with
     N = 256) keeps its synthetic AR at 128-192 but loses the real LM-O pose for most seeds (README, "Several
@@ -198,9 +207,9 @@ class PoseEstimator:
         self.model.eval()
         self.steps, self.solver, self.hypotheses, self.seed = int(steps), solver, max(1, int(hypotheses)), int(seed)
         self.params = params or SolverParams()
-        if select not in ("fitness", "depth"):
-            raise FloseInputError(None, f"unknown hypothesis selection {select!r}", "use select='fitness' or 'depth'",
-                                  field="select")
+        if select not in SELECTS:
+            raise FloseInputError(None, f"unknown hypothesis selection {select!r}",
+                                  "use select='fitness', 'depth' or 'depth+appearance'", field="select")
         self.select = select
         self.n_points = int(points) if points is not None else int(self.cfg.n_points)
         if not 16 <= self.n_points <= 65536:
@@ -221,6 +230,9 @@ class PoseEstimator:
 
             self.backend = make_backend(self.cfg.appearance)
             self.pca = PCAProjector.load(self.run_dir / "pca.safetensors")
+        elif select == "depth+appearance":
+            raise FloseInputError(self.run_dir / "config.json", "select='depth+appearance' needs appearance features, "
+                                  "but this checkpoint was trained without them", "use select='depth'", field="select")
         self.cache_dir = Path(cache_dir) if cache_dir is not None else self._default_cache()
         info = {}
         p = self.run_dir / "objects.json"
@@ -231,6 +243,7 @@ class PoseEstimator:
         self._fp_by_id: dict[int, tuple] = {}
         self._observations: dict[int, tuple] = {}
         self._checks: dict[int, tuple] = {}
+        self._looks: dict[int, tuple] = {}
 
     def _default_cache(self) -> Path:
         # a training run caches in RUN/features; the packaged checkpoint (and read-only runs) in the user cache
@@ -286,6 +299,7 @@ class PoseEstimator:
         n = len(requests)
         self._observations = {}  # id(target cloud) -> (cloud, DepthObservation), for this call's depth checks
         self._checks = {}  # id(solver result) -> (result, depth check), computed once per pose in this call
+        self._looks = {}  # id(solver result) -> (result, appearance agreement), likewise
         times = {k: 0.0 for k in STAGES}
         t0 = time.perf_counter()
         states = [self.prepare_object(r.model, r.diameter) for r in requests]
@@ -355,12 +369,14 @@ class PoseEstimator:
             for j, i in enumerate(valid):
                 sol, h, check = picks[j]
                 R, t = sol.model_to_camera()
-                conf = check if self.select == "depth" and np.isfinite(check) else float(sol.inlier_ratio)
+                conf = check if self.select != "fitness" and np.isfinite(check) else float(sol.inlier_ratio)
+                look = self._look(requests[i], clouds[i], states[i], sol) if self.select == "depth+appearance" else float("nan")
                 results[i] = PoseEstimate(
                     obj_id=int(requests[i].model.obj_id), R=R, t=t,
                     score=conf * float(requests[i].score) if sol.ok else 0.0,
                     ok=bool(sol.ok), message=sol.message, inlier_ratio=float(sol.inlier_ratio), fitness=float(sol.fitness),
-                    times={}, T_mm=items[j * H + h][0], T_hat_mm=items[j * H + h][1], key=requests[i].key, check=check)
+                    times={}, T_mm=items[j * H + h][0], T_hat_mm=items[j * H + h][1], key=requests[i].key, check=check,
+                    appearance=look)
         per = {k: v / max(1, len(valid)) for k, v in times.items()}
         per["lift"] = times["lift"] / n
         total = time.perf_counter() - t0
@@ -387,7 +403,7 @@ class PoseEstimator:
             r, tc, st = requests[i], clouds[i], states[i]
             if not self.refine:
                 h = self.choose_hypothesis(r, tc, st, cand) if H > 1 else 0
-                picks[j] = (cand[h], h, self._check(r, tc, st, cand[h]) if self.select == "depth" else float("nan"))
+                picks[j] = (cand[h], h, self._check(r, tc, st, cand[h]) if self.select != "fitness" else float("nan"))
                 continue
             keys = self.hypothesis_keys(r, tc, st, cand)
             top = [h for h in sorted(range(H), key=lambda h: keys[h], reverse=True)[:self.refine] if cand[h].ok]
@@ -420,7 +436,7 @@ class PoseEstimator:
                                           seconds=src.seconds, method=src.method + "+refine", ok=src.ok,
                                           message=src.message, inliers=res, info={**src.info, "refined_from": h}))
             b = self.choose_hypothesis(r, tc, st, refined)
-            picks[j] = (refined[b], members[b][0], self._check(r, tc, st, refined[b]) if self.select == "depth" else float("nan"))
+            picks[j] = (refined[b], members[b][0], self._check(r, tc, st, refined[b]) if self.select != "fitness" else float("nan"))
         return picks
 
     def _check(self, r: PoseRequest, tc, st: _ObjectState, c) -> float:
@@ -443,9 +459,32 @@ class PoseEstimator:
         self._checks[id(c)] = (c, score)
         return score
 
+    def _look(self, r: PoseRequest, tc, st: _ObjectState, c) -> float:
+        """Appearance agreement (:func:`flose.registration.verify.appearance_agreement`) of one solver result,
+        over the observed points inside the mask."""
+        if not c.ok or tc.features is None or st.qs.features is None:
+            return 0.0
+        hit = self._looks.get(id(c))
+        if hit is not None and hit[0] is c:
+            return hit[1]
+        from flose.registration.verify import appearance_agreement
+
+        sel = np.flatnonzero(tc.inside())
+        if len(sel) < 16:
+            sel = np.arange(len(tc.points))
+        sel = sel[:: max(1, -(-len(sel) // APPEARANCE_POINTS))]  # evenly strided, at most APPEARANCE_POINTS
+        score = appearance_agreement(tc.points[sel], tc.features[sel], *c.model_to_camera(), st.index.tree,
+                                     st.qs.features, r.diameter).score
+        self._looks[id(c)] = (c, score)
+        return score
+
     def hypothesis_keys(self, r: PoseRequest, tc, st: _ObjectState, cand: list) -> list[tuple]:
-        """Sort key per hypothesis (larger = better) under ``self.select``: ``(ok, depth check, fitness)`` or
-        ``(ok, fitness, inlier ratio)``."""
+        """Sort key per hypothesis (larger = better) under ``self.select``: ``(ok, depth check, fitness)``,
+        ``(ok, depth check + APPEARANCE_WEIGHT * appearance agreement, fitness)`` or ``(ok, fitness, inlier ratio)``."""
+        if self.select == "depth+appearance":
+            from flose.registration.verify import APPEARANCE_WEIGHT
+
+            return [(c.ok, self._check(r, tc, st, c) + APPEARANCE_WEIGHT * self._look(r, tc, st, c), c.fitness) for c in cand]
         if self.select == "depth":
             return [(c.ok, self._check(r, tc, st, c), c.fitness) for c in cand]
         return [(c.ok, c.fitness, c.inlier_ratio) for c in cand]

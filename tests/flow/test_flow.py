@@ -455,3 +455,45 @@ def test_overfit_one_fixed_batch_cpu_preset():
     print(f"\noverfit: loss {l0:.4f} -> {l1:.6f} (x{l0 / l1:.0f}) in {steps} steps, {secs:.1f} s")
     assert l0 > 0.1
     assert l0 / l1 >= 10, (l0, l1, steps, secs)
+
+
+# --------------------------------------------------------------------------------------------------
+# feature-match hint (beyond the paper; DiTConfig.match_hint)
+# --------------------------------------------------------------------------------------------------
+
+
+def test_feature_match_hint_is_the_matched_query_position():
+    from flose.flow.encoding import feature_match_hint
+
+    g = torch.Generator().manual_seed(0)
+    B, N = 2, 50
+    q = torch.randn(B, N, 3, generator=g)
+    f_q = torch.randn(B, N, 16, generator=g)
+    perm = torch.randperm(N, generator=g)
+    # each target point carries (a noisy copy of) the feature of query point perm[i]
+    f_t = f_q[:, perm] + 0.05 * torch.randn(B, N, 16, generator=g)
+    h = feature_match_hint(f_q, f_t, q, temperature=0.02)
+    assert h.shape == (B, N, 3) and h.dtype == torch.float32
+    torch.testing.assert_close(h, q[:, perm], atol=1e-3, rtol=0)
+    # a high temperature averages: every hint tends to the centroid of Q
+    flat = feature_match_hint(f_q, f_t, q, temperature=100.0)
+    torch.testing.assert_close(flat, q.mean(1, keepdim=True).expand_as(flat), atol=0.05, rtol=0)
+    with pytest.raises(ValueError, match="do not fit"):
+        feature_match_hint(f_q, f_t[..., :8], q)
+
+
+def test_flowdit_with_match_hint_conditions_on_it():
+    cfg = DiTConfig.preset("tiny", match_hint=True)
+    model = _randomize_zero_inits(FlowDiT(cfg)).eval()
+    assert model.cond_dim == COND_DIM + 63 and model.in_proj.in_features == COND_DIM + 63
+    B, N = 2, 12
+    feats, coords, normals, x_t, t = _inputs(B, N)
+    hint = torch.randn(B, 2 * N, 3)
+    v = model(x_t, t, model.prepare(feats, coords, normals, N, hint=hint))
+    assert v.shape == (B, 2 * N, 3) and torch.isfinite(v).all()
+    v2 = model(x_t, t, model.prepare(feats, coords, normals, N, hint=hint + 0.3))
+    assert (v - v2).abs().max() > 1e-4  # the hint enters the velocity
+    with pytest.raises(ValueError, match="match hint"):
+        model.prepare(feats, coords, normals, N)
+    with pytest.raises(ValueError, match="match_hint=False"):
+        FlowDiT(DiTConfig.preset("tiny")).prepare(feats, coords, normals, N, hint=hint)

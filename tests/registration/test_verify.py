@@ -53,3 +53,40 @@ def test_missing_depth_and_empty_mask(scene):
     assert depth_consistency(sc, obs, np.full((3, 3), np.nan), t, diam).score == 0.0
     with pytest.raises(ValueError, match="shape"):
         DepthObservation.of(obs.depth, obs.mask[:10], K)
+
+
+def _textured_sphere(n=4000, seed=0):
+    """Points on a sphere of radius 50 mm (a shape every rotation about its centre fits equally well) and a
+    smooth 'texture' feature per point that does depend on where on the sphere the point is."""
+    rng = np.random.default_rng(seed)
+    P = rng.normal(size=(n, 3))
+    P = 50.0 * P / np.linalg.norm(P, axis=1, keepdims=True)
+    u = P / 50.0
+    F = np.stack([np.cos(3 * u[:, 0]), np.sin(3 * u[:, 0]), u[:, 1], u[:, 2] ** 2, np.sin(2 * u[:, 1] + u[:, 2])], 1)
+    return P, F
+
+
+def test_appearance_agreement_tells_a_turned_pose_that_fits_the_shape():
+    from scipy.spatial import cKDTree
+
+    from flose.registration.verify import appearance_agreement
+
+    Q, Fq = _textured_sphere(seed=0)
+    P_model, Ft = _textured_sphere(1500, seed=1)  # observed points: other samples of the same surface
+    vis = P_model[:, 2] < 0  # the half facing the camera
+    R = axis_angle_to_R([0.2, 0.7, -0.4], 0.8)
+    t = np.array([10.0, -5.0, 600.0])
+    P_cam = P_model[vis] @ R.T + t
+    tree, diam = cKDTree(Q), 100.0
+    good = appearance_agreement(P_cam, Ft[vis], R, t, tree, Fq, diam)
+    assert good.score > 0.95 and good.covered > 0.99 and good.points == int(vis.sum())
+    turned = R @ axis_angle_to_R([0.0, 1.0, 0.0], np.pi)  # puts the same sphere in the same place
+    bad = appearance_agreement(P_cam, Ft[vis], turned, t, tree, Fq, diam)
+    assert bad.covered > 0.99  # geometrically it explains every point...
+    assert bad.score < good.score - 0.3  # ...but the texture is in the wrong place
+    # a pose that puts the model far from every observed point (beyond 5 % of the diameter) pairs nothing
+    off = appearance_agreement(P_cam, Ft[vis], R, t + np.array([0.0, 0.0, 3 * diam]), tree, Fq, diam)
+    assert off.points == 0 and off.score == 0.0
+    assert appearance_agreement(P_cam, Ft[vis], np.full((3, 3), np.nan), t, tree, Fq, diam).points == 0
+    with pytest.raises(ValueError, match="features"):
+        appearance_agreement(P_cam, Ft[vis][:10], R, t, tree, Fq, diam)

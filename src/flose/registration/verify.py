@@ -17,6 +17,12 @@ hypothesis' projected box (strided so that at most ``max_rays`` rays are cast):
 
 ``tau = tau_frac * diameter`` (default 5 %). Units: mm; depth 0 = missing. Pixel convention: OpenCV (integer
 coordinates are pixel centres), as :func:`flose.geometry.camera.pixel_rays`.
+
+Depth cannot tell two poses apart that put the model's surface in the same place (a near-symmetric shape turned
+over): measured on the real TYO-L basket, a wrong pose scored 0.523 and the right one 0.522. The appearance can:
+:func:`appearance_agreement` compares the frozen appearance features of the observed points with those of the
+model points the pose puts them on (mean cosine; 0.371 vs 0.473 for that pair). ``PoseEstimator(select=
+"depth+appearance")`` ranks by ``depth score + APPEARANCE_WEIGHT * agreement``.
 """
 
 from __future__ import annotations
@@ -114,6 +120,51 @@ def depth_consistency(scene, obs: DepthObservation, R: np.ndarray, t: np.ndarray
         return DepthCheck(0.0, 0.0, violation, len(xs))
     explained = float((seen & hit & (np.abs(d_r - d_o) < tau)).sum()) / n_seen
     return DepthCheck(explained * (1.0 - violation), explained, violation, len(xs))
+
+
+#: Weight of the appearance agreement next to the depth score for ``select="depth+appearance"``. Picked on the
+#: demo's synthetic split and the real TYO-L image from the refined candidates of two 45-minute models (any weight
+#: in 0.1..1 gave the same choices there); checked on the second synthetic split (README, "Appearance check").
+APPEARANCE_WEIGHT = 0.5
+
+
+@dataclass(frozen=True)
+class AppearanceCheck:
+    """Result of :func:`appearance_agreement`: ``score`` the mean cosine in [-1, 1] over the ``points`` observed
+    points that land within the radius of the model (``covered``: their fraction of all observed points)."""
+
+    score: float
+    covered: float
+    points: int
+
+
+def appearance_agreement(points: np.ndarray, features: np.ndarray, R: np.ndarray, t: np.ndarray, model_tree,
+                         model_features: np.ndarray, diameter: float, radius_frac: float = 0.05) -> AppearanceCheck:
+    """How well a pose matches what the object looks like: each observed point is mapped into the model frame
+    by the pose, paired with its nearest model point, and the two appearance features are compared (cosine).
+
+    points (M, 3) mm camera frame and their features (M, F) (``target_features``); R (3, 3), t (3,) mm model ->
+    camera; model_tree: a ``cKDTree`` over the model points (Mq, 3) mm (``ModelIndex.tree``) whose features are
+    model_features (Mq, F) (``query_features``, the same PCA). Points farther than ``radius_frac * diameter``
+    from the model are left out (the pose does not explain them; the depth check scores that). Returns score 0
+    when no point lands on the model.
+    """
+    P = np.asarray(points, dtype=np.float64)
+    Fq = np.asarray(model_features, dtype=np.float64)
+    Ft = np.asarray(features, dtype=np.float64)
+    if len(P) != len(Ft):
+        raise ValueError(f"{len(P)} points but {len(Ft)} features")
+    R = np.asarray(R, dtype=np.float64)
+    t = np.asarray(t, dtype=np.float64).reshape(3)
+    if len(P) == 0 or not np.all(np.isfinite(R)) or not np.all(np.isfinite(t)):
+        return AppearanceCheck(0.0, 0.0, 0)
+    d, idx = model_tree.query((P - t) @ R)  # x_model = R^T (x_cam - t)
+    ok = d < radius_frac * float(diameter)
+    if not ok.any():
+        return AppearanceCheck(0.0, 0.0, 0)
+    a, b = Ft[ok], Fq[idx[ok]]
+    cos = (a * b).sum(1) / np.maximum(np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1), 1e-12)
+    return AppearanceCheck(float(cos.mean()), float(ok.mean()), int(ok.sum()))
 
 
 def principal_axes(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
