@@ -18,9 +18,10 @@ def test_packaged_checkpoint_is_complete():
 def test_demo_runs_end_to_end(tmp_path):
     out = tmp_path / "demo"
     assert main(["demo", "--out", str(out), "--scenes", "1", "--images-per-scene", "1", "--real", str(SHARED / "data" / "real"),
-                 "--threads", "1", "--steps", "2", "--hypotheses", "2", "--select", "depth"]) == 0
+                 "--threads", "1", "--steps", "2", "--hypotheses", "2", "--refine", "1"]) == 0
     rep = json.loads((out / "demo_report.json").read_text())
-    assert rep["settings"]["hypotheses"] == 2 and rep["settings"]["select"] == "depth" and rep["settings"]["steps"] == 2
+    st = rep["settings"]
+    assert (st["hypotheses"], st["select"], st["steps"], st["refine"]) == (2, "depth+appearance", 2, 1)  # the default select
     s = rep["synthetic"]["scores"]
     assert 0.0 <= s["bop19_average_recall"] <= 1.0
     assert rep["synthetic"]["summary"]["estimates"] + rep["synthetic"]["summary"]["failed"] > 0

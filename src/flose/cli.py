@@ -153,8 +153,6 @@ def train(
     no_overlap: bool = typer.Option(False, "--no-overlap", help="ablation: appearance features only"),
     match_weight: Optional[float] = typer.Option(None, "--match-weight", help="weight of the encoder's correspondence "
                                                  "(InfoNCE) term next to the overlap BCE; 0 = the paper's BCE only"),
-    match_hint: Optional[bool] = typer.Option(None, "--match-hint/--no-match-hint", help="condition the flow also on "
-                                              "where the encoder features match each target point (beyond the paper)"),
     seed: Optional[int] = typer.Option(None, "--seed"),
     threads: Optional[int] = typer.Option(None, "--threads", help="torch CPU threads (1 is fastest on a busy machine)"),
     stop_at_step: Optional[int] = typer.Option(None, "--stop-at-step", help="stop the phase after this optimiser step "
@@ -191,8 +189,6 @@ def train(
         if match_weight < 0:
             raise FloseInputError(None, f"--match-weight {match_weight} is negative", "use 0 (off) or a positive weight")
         kw["encoder"] = replace(cfg.encoder, match_weight=match_weight)
-    if match_hint is not None:
-        kw["flow"] = replace(cfg.flow, match_hint=match_hint)
     cfg = replace(cfg, **kw)
     # on --resume the run's saved config wins, except explicit schedule lengths (continue a finished run longer)
     resume_steps = {k: v for k, v in (("steps_encoder", steps_encoder), ("steps_flow", steps_flow)) if v is not None}
@@ -280,7 +276,7 @@ def demo(
     checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="default: the packaged model"),
     steps: int = typer.Option(2, "--steps", help="Euler steps K"),
     hypotheses: int = typer.Option(16, "--hypotheses", help="flow samples per object (1 = the paper)"),
-    select: str = typer.Option("depth", "--select", help="fitness | depth | depth+appearance: how one of the hypotheses is kept"),
+    select: str = typer.Option("depth+appearance", "--select", help="fitness | depth | depth+appearance: how one of the hypotheses is kept"),
     points: Optional[int] = typer.Option(128, "--points", help="target/query points per flow sample (the packaged checkpoint's N is 256)"),
     refine: int = typer.Option(4, "--refine", help="refine the best R hypotheses (and their turns) on the dense cloud, choose again (0 = off)"),
     paper: bool = typer.Option(False, "--paper", help="the paper's inference instead: K = 10, one sample, ICP fitness, no refinement, the checkpoint's N"),

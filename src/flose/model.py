@@ -16,7 +16,7 @@ from flose.data.samples import PointSample
 from flose.features.overlap import OverlapEncoder, correspondence_loss, overlap_loss
 from flose.flow.cfm import cfm_loss, euler_sample, loss_weight, noise_like, sample_time
 from flose.flow.dit import FlowCondition, FlowDiT
-from flose.flow.encoding import feature_match_hint, fuse_features
+from flose.flow.encoding import fuse_features
 
 
 def collate(samples: list[PointSample], feat_dim: int, device: torch.device | str = "cpu") -> dict:
@@ -67,19 +67,12 @@ class FloseModel(nn.Module):
                       "o_q": out["o_q"].detach(), "o_t": out["o_t"].detach()}
 
     # ---- conditioning
-    def encoder_features(self, batch: dict, grad: bool = False) -> tuple[torch.Tensor, torch.Tensor] | None:
-        """The encoder's hidden features (o_q (B, N, F), o_t (B, N, F)), or None with ``use_overlap`` off."""
-        if not self.cfg.use_overlap:
-            return None
-        with torch.set_grad_enabled(grad):
-            return self.encoder.features(batch["q"], batch["q_nrm"], batch["t"], batch["t_nrm"])
-
-    def features(self, batch: dict, grad: bool = False, enc: tuple | None = None) -> torch.Tensor:
-        """F = norm(norm(O) + norm(S)) for all 2N points (B, 2N, F); switches from the config. ``enc``: the
-        :meth:`encoder_features` of this batch when already computed."""
+    def features(self, batch: dict, grad: bool = False) -> torch.Tensor:
+        """F = norm(norm(O) + norm(S)) for all 2N points (B, 2N, F); switches from the config."""
         O = None
         if self.cfg.use_overlap:
-            o_q, o_t = enc if enc is not None else self.encoder_features(batch, grad)
+            with torch.set_grad_enabled(grad):
+                o_q, o_t = self.encoder.features(batch["q"], batch["q_nrm"], batch["t"], batch["t_nrm"])
             O = torch.cat([o_q, o_t], 1).float()
         S = torch.cat([batch["feat_q"], batch["feat_t"]], 1) if self.cfg.use_appearance else None
         if O is None and S is None:
@@ -87,17 +80,10 @@ class FloseModel(nn.Module):
         return fuse_features(O, S, use_overlap=O is not None, use_appearance=S is not None)
 
     def condition(self, batch: dict, grad: bool = False) -> FlowCondition:
-        enc = self.encoder_features(batch, grad)
-        F = self.features(batch, grad=grad, enc=enc)
+        F = self.features(batch, grad=grad)
         coords = torch.cat([batch["q"], batch["t"]], 1)
         normals = torch.cat([batch["q_nrm"], batch["t_nrm"]], 1)
-        N = batch["q"].shape[1]
-        hint = None
-        if self.cfg.flow.match_hint:  # from the encoder features O (trained for correspondence), else from F
-            f_q, f_t = enc if enc is not None else (F[:, :N], F[:, N:])
-            t_hint = feature_match_hint(f_q, f_t, batch["q"], self.cfg.flow.hint_temperature)
-            hint = torch.cat([batch["q"].float(), t_hint], 1)
-        return self.flow.prepare(F, coords, normals, N, hint=hint)
+        return self.flow.prepare(F, coords, normals, batch["q"].shape[1])
 
     # ---- phase 2
     def flow_loss(self, batch: dict, generator: torch.Generator | None = None) -> tuple[torch.Tensor, dict]:

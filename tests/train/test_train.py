@@ -71,33 +71,6 @@ def test_encoder_correspondence_term_is_trained_and_logged(data, tmp_path):
     assert "loss_match" not in parts and loss.item() == parts["loss_bce"]
 
 
-def test_flow_phase_with_match_hint_on_a_trained_encoder(data, tmp_path):
-    """`flose train --phase flow --match-hint` on a run with a trained encoder: the flow is rebuilt with the wider
-    conditioning and trained, the encoder stays the run's, and the saved run predicts with the hint."""
-    from flose.cli import main
-
-    run = tmp_path / "run"
-    train(_cfg(), data, "train_pbr", run, phase="encoder", progress=False)
-    enc = load_safetensors(run / "encoder.safetensors")
-    assert main(["train", "--dataset", str(data), "--out", str(run), "--preset", "tiny", "--phase", "flow", "--match-hint"]) == 0
-    model, cfg = load_model(run)
-    assert cfg.flow.match_hint and model.flow.in_proj.in_features == model.flow.cond_dim == 64 + 210 + 63
-    _same(load_safetensors(run / "encoder.safetensors"), enc)  # phase 2 leaves the encoder alone
-    from flose.train import TrainData
-
-    b = TrainData(cfg, data, "train_pbr", run, progress=False).batch("flow", 0, range(2), "cpu")
-    seen = []
-    import flose.model as fm
-
-    orig = fm.feature_match_hint
-    fm.feature_match_hint = lambda *a, **k: seen.append(1) or orig(*a, **k)
-    try:
-        t_hat = model.eval().sample(b, 2)
-    finally:
-        fm.feature_match_hint = orig
-    assert seen and t_hat.shape == b["t_r"].shape and torch.isfinite(t_hat).all()
-
-
 def test_resume_gives_the_same_weights(data, tmp_path):
     cfg = _cfg(steps_encoder=4, steps_flow=4)
     a, b = tmp_path / "a", tmp_path / "b"

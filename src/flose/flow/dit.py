@@ -101,10 +101,6 @@ class DiTConfig:
     # optimal linear x0 estimate, Karras et al. 2022; trains much faster, see cfm.edm_coeffs)
     param: str = "velocity"
     sigma_data: float = 0.25  # per-axis RMS of T^r in the normalised frame (edm only)
-    # beyond the paper: one more conditioning attribute per point, the feature-match hint
-    # (``flose.flow.encoding.feature_match_hint``; Q rows: their own position), Fourier-encoded like the others
-    match_hint: bool = False
-    hint_temperature: float = 0.02
 
     PRESETS = ("cpu", "paper", "tiny")
 
@@ -322,8 +318,7 @@ class FlowDiT(nn.Module):
         D = cfg.width
         self.xi = PositionalEncoder(cfg.n_freqs)
         self.feat_dim = cfg.feat_dim
-        self.hint_dim = self.xi.vec_dim if cfg.match_hint else 0
-        self.cond_dim = cfg.feat_dim + self.xi.out_dim + self.hint_dim  # 64 + 210 = 274 (+ 63 with the hint)
+        self.cond_dim = cfg.feat_dim + self.xi.out_dim  # 64 + 210 = 274
         s = self.xi.slices["noisy"]
         self._noisy_cols = slice(cfg.feat_dim + s.start, cfg.feat_dim + s.stop)
 
@@ -377,7 +372,6 @@ class FlowDiT(nn.Module):
         normals: Tensor,
         n_query: int,
         flag: Tensor | None = None,
-        hint: Tensor | None = None,
     ) -> FlowCondition:
         """Project the step-independent inputs once.
 
@@ -387,8 +381,6 @@ class FlowDiT(nn.Module):
             normals: ``(B, M, 3)``.
             n_query: number of Q rows (the first ``n_query`` of ``M``).
             flag: ``(B, M, 1)``; default 0 on Q rows, 1 on T rows (``make_flag``).
-            hint: ``(B, M, 3)`` feature-match hint (``config.match_hint`` only; required then): Q rows their
-                own position, T rows ``feature_match_hint``. Appended after the paper's columns.
         """
         B, M, _ = coords.shape
         if feats.shape[:2] != (B, M) or feats.shape[-1] != self.feat_dim:
@@ -399,15 +391,7 @@ class FlowDiT(nn.Module):
             flag = make_flag(B, n_query, M - n_query, device=coords.device)
         ec, en, ef = self.xi.static(coords, normals, flag)
         zeros = ec.new_zeros(B, M, self._noisy_cols.stop - self._noisy_cols.start)
-        parts = [feats.to(ec.dtype), ec, en, zeros, ef]  # x_t columns left at 0
-        if self.config.match_hint:
-            if hint is None or hint.shape != coords.shape:
-                raise ValueError(f"this flow model is conditioned on a match hint (B, M, 3) = {tuple(coords.shape)}, "
-                                 f"got {None if hint is None else tuple(hint.shape)}")
-            parts.append(self.xi.embed(hint))
-        elif hint is not None:
-            raise ValueError("a match hint was given but this flow model has match_hint=False")
-        c_static = torch.cat(parts, dim=-1)
+        c_static = torch.cat((feats.to(ec.dtype), ec, en, zeros, ef), dim=-1)  # x_t columns left at 0
         h0 = self.in_proj(c_static).float() + self.part_embed(self._part_ids(B, M, n_query, coords.device)).float()
         return FlowCondition(h0, n_query)
 
@@ -491,7 +475,6 @@ class FlowDiT(nn.Module):
         normals: Tensor,
         n_query: int,
         flag: Tensor | None = None,
-        hint: Tensor | None = None,
     ) -> Tensor:
         """One-shot convenience: ``prepare`` + ``forward`` (nothing cached)."""
-        return self(x_t, t, self.prepare(feats, coords, normals, n_query, flag, hint))
+        return self(x_t, t, self.prepare(feats, coords, normals, n_query, flag))

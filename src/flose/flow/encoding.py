@@ -38,7 +38,6 @@ __all__ = [
     "build_condition",
     "make_flag",
     "stack_parts",
-    "feature_match_hint",
     "XI_DIM",
     "FEAT_DIM",
     "COND_DIM",
@@ -200,19 +199,3 @@ def stack_parts(q: Tensor, t: Tensor) -> Tensor:
     if q.shape[0] != t.shape[0] or q.shape[2:] != t.shape[2:]:
         raise ValueError(f"cannot stack {tuple(q.shape)} and {tuple(t.shape)}")
     return torch.cat((q, t), dim=1)
-
-
-def feature_match_hint(f_q: Tensor, f_t: Tensor, q: Tensor, temperature: float = 0.02) -> Tensor:
-    """Where the features say each target point lies on the model: the soft-argmax of the cosine similarity of
-    its feature to every query feature, over the query positions (beyond the paper; ``DiTConfig.match_hint``).
-
-    f_q (B, Nq, F), f_t (B, Nt, F) (e.g. the encoder features O trained with the correspondence term), q
-    (B, Nq, 3) the query points, normalised frame. Returns (B, Nt, 3) float32, in the normalised query frame:
-    the same frame as the flow's target ``T^r``, so it is a direct (noisy) guess of it that the flow can refine
-    instead of having to find the match through attention. ``temperature`` scales the cosine before the softmax
-    (small: near the single most similar query point).
-    """
-    if f_q.shape[0] != f_t.shape[0] or f_q.shape[-1] != f_t.shape[-1] or q.shape[:2] != f_q.shape[:2]:
-        raise ValueError(f"feature_match_hint: f_q {tuple(f_q.shape)}, f_t {tuple(f_t.shape)}, q {tuple(q.shape)} do not fit")
-    sim = l2_normalize(f_t.float()) @ l2_normalize(f_q.float()).transpose(1, 2)
-    return (sim / temperature).softmax(-1) @ q.float()
