@@ -31,8 +31,7 @@ from bench_pipeline import collect, gt_lookup  # noqa: E402
 from flose.data.bop import BopDataset
 from flose.eval.metrics import mssd
 from flose.geometry.symmetry import symmetry_transformations
-from flose.pipeline import APPEARANCE_POINTS, PoseEstimator
-from flose.registration.verify import appearance_agreement
+from flose.pipeline import PoseEstimator
 
 WEIGHTS = (0.0, 0.1, 0.25, 0.5, 1.0, 2.0, 4.0)
 
@@ -49,14 +48,10 @@ class Recorder(PoseEstimator):
         if cand and "refined_from" in cand[0].info:
             R, t = self.gt[r.key]
             Rs, ts = self.syms[int(r.model.obj_id)]
-            sel = np.flatnonzero(tc.inside())
-            sel = sel[:: max(1, -(-len(sel) // APPEARANCE_POINTS))]
             rows = []
-            for c in cand:
+            for c in cand:  # the pipeline's own depth check and appearance agreement of each candidate
                 e = mssd(*c.model_to_camera(), R, t, r.model.vertices, Rs, ts) / r.diameter if c.ok else np.inf
-                a = appearance_agreement(tc.points[sel], tc.features[sel], *c.model_to_camera(), st.index.tree,
-                                         st.qs.features, r.diameter).score if c.ok else 0.0
-                rows.append((float(e), float(self._check(r, tc, st, c)), float(a)))
+                rows.append((float(e), float(self._check(r, tc, st, c)), float(self._look(r, tc, st, c))))
             self.log.append({"key": [int(x) for x in r.key], "rows": rows})
         return b
 

@@ -242,8 +242,7 @@ class PoseEstimator:
         self._objects: dict[str, _ObjectState] = {}
         self._fp_by_id: dict[int, tuple] = {}
         self._observations: dict[int, tuple] = {}
-        self._checks: dict[int, tuple] = {}
-        self._looks: dict[int, tuple] = {}
+        self._checks: dict[tuple, tuple] = {}
 
     def _default_cache(self) -> Path:
         # a training run caches in RUN/features; the packaged checkpoint (and read-only runs) in the user cache
@@ -298,8 +297,7 @@ class PoseEstimator:
             return []
         n = len(requests)
         self._observations = {}  # id(target cloud) -> (cloud, DepthObservation), for this call's depth checks
-        self._checks = {}  # id(solver result) -> (result, depth check), computed once per pose in this call
-        self._looks = {}  # id(solver result) -> (result, appearance agreement), likewise
+        self._checks = {}  # (kind, id(solver result)) -> (result, check), computed once per pose in this call
         times = {k: 0.0 for k in STAGES}
         t0 = time.perf_counter()
         states = [self.prepare_object(r.model, r.diameter) for r in requests]
@@ -449,34 +447,34 @@ class PoseEstimator:
             from flose.geometry.render import ModelScene
 
             st.scene = ModelScene(r.model)
-        hit = self._checks.get(id(c))
-        if hit is not None and hit[0] is c:  # ranking and reporting ask for the same pose's check
-            return hit[1]
         obs = self._observations.get(id(tc))
         if obs is None or obs[0] is not tc:
             obs = self._observations[id(tc)] = (tc, DepthObservation.of(r.depth, tc.mask, r.camera.K))
-        score = depth_consistency(st.scene, obs[1], *c.model_to_camera(), r.diameter).score
-        self._checks[id(c)] = (c, score)
-        return score
+        return self._memo("depth", c, lambda: depth_consistency(st.scene, obs[1], *c.model_to_camera(), r.diameter).score)
 
     def _look(self, r: PoseRequest, tc, st: _ObjectState, c) -> float:
         """Appearance agreement (:func:`flose.registration.verify.appearance_agreement`) of one solver result,
         over the observed points inside the mask."""
         if not c.ok or tc.features is None or st.qs.features is None:
             return 0.0
-        hit = self._looks.get(id(c))
-        if hit is not None and hit[0] is c:
-            return hit[1]
         from flose.registration.verify import appearance_agreement
 
         sel = np.flatnonzero(tc.inside())
         if len(sel) < 16:
             sel = np.arange(len(tc.points))
         sel = sel[:: max(1, -(-len(sel) // APPEARANCE_POINTS))]  # evenly strided, at most APPEARANCE_POINTS
-        score = appearance_agreement(tc.points[sel], tc.features[sel], *c.model_to_camera(), st.index.tree,
-                                     st.qs.features, r.diameter).score
-        self._looks[id(c)] = (c, score)
-        return score
+        return self._memo("appearance", c, lambda: appearance_agreement(
+            tc.points[sel], tc.features[sel], *c.model_to_camera(), st.index.tree, st.qs.features, r.diameter).score)
+
+    def _memo(self, kind: str, c, compute) -> float:
+        """A check of one solver result, computed once per :meth:`estimate` call (ranking and reporting ask for the
+        same pose's check)."""
+        hit = self._checks.get((kind, id(c)))
+        if hit is not None and hit[0] is c:
+            return hit[1]
+        value = compute()
+        self._checks[(kind, id(c))] = (c, value)
+        return value
 
     def hypothesis_keys(self, r: PoseRequest, tc, st: _ObjectState, cand: list) -> list[tuple]:
         """Sort key per hypothesis (larger = better) under ``self.select``: ``(ok, depth check, fitness)``,
