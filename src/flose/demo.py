@@ -105,6 +105,6 @@ def run_demo(out: Path, seed: int = 0, scenes: int = 3, images_per_scene: int = 
              + (f" --refine {refine}" + ("" if flips else " --no-flips") if refine else ""))
     c.print(f"the same settings on your data: flose predict --dataset DIR --out FILE.csv {flags}")
     if hypotheses == 1 and not refine:
-        c.print("more accurate with this checkpoint (synthetic AR 0.21 -> 0.93, the real LM-O and TYO-L objects posed right; "
-                "README, 'Dense refinement and turned hypotheses'): flose demo (without --paper)")
+        c.print("more accurate with this checkpoint (synthetic AR 0.21 -> 0.96, the real LM-O and TYO-L objects posed right; "
+                "README, 'Appearance check'): flose demo (without --paper)")
     return report
