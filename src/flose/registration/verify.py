@@ -124,7 +124,8 @@ def depth_consistency(scene, obs: DepthObservation, R: np.ndarray, t: np.ndarray
 
 #: Weight of the appearance agreement next to the depth score for ``select="depth+appearance"``. Picked on the
 #: demo's synthetic split and the real TYO-L image from the refined candidates of two 45-minute models (any weight
-#: in 0.1..1 gave the same choices there); checked on the second synthetic split (README, "Appearance check").
+#: in 0.1..1 gave the same choices there); checked on the second synthetic split and five checkpoints with
+#: ``benchmarks/bench_select_weight.py`` (0.5 best or tied on every set; README, "Appearance check").
 APPEARANCE_WEIGHT = 0.5
 
 
