@@ -13,7 +13,7 @@ candidate: what any selector could reach from these candidates).
 (``--synthetic``: ``flose synth --out DIR --scenes 3 --images-per-scene 5 --seed 1000 --splits test``, the demo's
 split; ``--held-out``: the same with ``--seed 2000``.) The candidates come from the ``depth`` selection's refinement
 (its top 4 by depth), so w changes only the final choice here; ``PoseEstimator(select="depth+appearance")`` also
-uses the sum to pick the 4 it refines.
+uses the sum to pick the 4 it refines. On the real sets the JSON also keeps every candidate per seed.
 """
 
 from __future__ import annotations
@@ -89,6 +89,8 @@ def main():
             collect(est, ds)
             log += est.log
         res = {"objects": len(log), "oracle": success(log, None), **{f"w={w:g}": success(log, w) for w in WEIGHTS}}
+        if name in ("tyol", "lmo"):  # one object per seed: keep each candidate (MSSD / diameter, depth, agreement)
+            res["candidates_per_seed"] = [[[round(x, 4) for x in row] for row in item["rows"]] for item in log]
         report["sets"][name] = res
         print(name, json.dumps({k: round(v, 3) if isinstance(v, float) else v for k, v in res.items()}), flush=True)
     if a.out:

@@ -139,7 +139,7 @@ def train(
     split: str = typer.Option("train_pbr", "--split"),
     preset: str = typer.Option("cpu", "--preset", help="cpu | paper | tiny"),
     phase: Optional[str] = typer.Option(None, "--phase", help="encoder | flow (default: both, encoder first)"),
-    max_minutes: Optional[float] = typer.Option(None, "--max-minutes", help="time budget of the whole run (30 % encoder, the rest flow); "
+    max_minutes: Optional[float] = typer.Option(None, "--max-minutes", help="time budget of the whole run (encoder 45 % with --preset cpu, 30 % with paper; the rest flow); "
                                                 "the learning-rate schedules are fitted to it"),
     resume: bool = typer.Option(False, "--resume", help="continue from RUN_DIR/train_state"),
     init: Optional[Path] = typer.Option(None, "--init", help="initialise from a run dir / safetensors (by name, matching shapes)"),

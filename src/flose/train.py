@@ -574,9 +574,10 @@ def train(cfg: FloseConfig, dataset: str | Path, split: str, run_dir: str | Path
           max_minutes: float | None = None, resume: bool = False, init: str | Path | None = None,
           progress: bool = True, device: str | None = None, max_images: int | None = None,
           stop_at_step: int | None = None, resume_steps: dict | None = None) -> dict:
-    """Train both phases (or one) into ``run_dir``. ``max_minutes`` bounds the whole call: the encoder gets 30 %
-    of it (after data preparation), the flow the rest; each phase's learning-rate schedule is fitted to its
-    minutes (``Trainer.run``), so a budget-stopped run ends annealed.
+    """Train both phases (or one) into ``run_dir``. ``max_minutes`` bounds the whole call: the encoder gets
+    ``cfg.train.encoder_budget_share`` of it (after data preparation; cpu 45 %, paper 30 %), the flow the rest;
+    each phase's learning-rate schedule is fitted to its minutes (``Trainer.run``), so a budget-stopped run ends
+    annealed.
 
     resume_steps: with ``resume``, new schedule lengths for the saved run, e.g. ``{"steps_flow": 3100}``
     (``flose train --resume --steps-flow N``): the run continues from its checkpoint on a cosine schedule that

@@ -21,7 +21,7 @@ coordinates are pixel centres), as :func:`flose.geometry.camera.pixel_rays`.
 Depth cannot tell two poses apart that put the model's surface in the same place (a near-symmetric shape turned
 over): measured on the real TYO-L basket, a wrong pose scored 0.523 and the right one 0.522. The appearance can:
 :func:`appearance_agreement` compares the frozen appearance features of the observed points with those of the
-model points the pose puts them on (mean cosine; 0.371 vs 0.473 for that pair). ``PoseEstimator(select=
+model points the pose puts them on (mean cosine; 0.374 vs 0.478 for that pair). ``PoseEstimator(select=
 "depth+appearance")`` ranks by ``depth score + APPEARANCE_WEIGHT * agreement``.
 """
 
