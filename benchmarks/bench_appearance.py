@@ -2,7 +2,7 @@
 
 For every backend: the time of one 224-px crop (``dense`` on a (1, 224, 224, 3) image; warm), the time
 of the multi-view query features of one object, their coverage, and a discriminability measure on the
-built-in coloured objects (``flose.data.objects.builtin_objects``; a coloured cube if absent):
+built-in coloured objects (``flose.synth.objects.builtin_objects``; a coloured cube if absent):
 
 * render the object at random poses in a 640 x 480 camera over a textured support plane (the
   "target" view, another lighting than the query renderings);
@@ -33,7 +33,7 @@ import numpy as np
 
 def _objects(ids):
     try:
-        from flose.data.objects import builtin_objects
+        from flose.synth.objects import builtin_objects
 
         objs = {m.obj_id: m for m, _ in builtin_objects()}
         return [objs[i] for i in ids if i in objs], "builtin_objects"
@@ -44,7 +44,7 @@ def _objects(ids):
 def _coloured_cube():
     import trimesh
 
-    from flose.data.types import ObjectModel
+    from flose.types import ObjectModel
 
     m = trimesh.creation.box(extents=(100.0, 100.0, 100.0))
     m = m.subdivide().subdivide().subdivide()
@@ -126,8 +126,8 @@ def real_targets(root):
     """The real BOP test images under ``shared/data/real`` (LM-O can, TYO-L basket): [(name, model, rgb, mask, K, R, t)]."""
     from pathlib import Path
 
-    from flose.data.io import read_json, read_mask, read_rgb
-    from flose.data.mesh import load_model
+    from flose.io.files import read_json, read_mask, read_rgb
+    from flose.io.mesh import load_mesh
 
     out = []
     root = Path(root)
@@ -140,7 +140,7 @@ def real_targets(root):
         im = str(tgt["im_id"])
         gt = read_json(sc / "scene_gt.json")[im][0]
         cam = read_json(sc / "scene_camera.json")[im]
-        model = load_model(d / "models" / f"obj_{tgt['obj_id']:06d}.ply", tgt["obj_id"])
+        model = load_mesh(d / "models" / f"obj_{tgt['obj_id']:06d}.ply", tgt["obj_id"])
         rgb = read_rgb(sc / "rgb" / f"{tgt['im_id']:06d}.png")
         mask = read_mask(sc / "mask_visib" / f"{tgt['im_id']:06d}_000000.png")
         out.append((name, model, rgb, mask, np.array(cam["cam_K"]).reshape(3, 3),

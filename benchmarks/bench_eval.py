@@ -15,8 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
-from flose.data.bop import read_results_csv
-from flose.data.types import Estimate
+from flose.io.bop import read_results_csv
+from flose.types import Estimate
 from flose.eval.evaluate import evaluate_results
 from flose.geometry.rigid import axis_angle_to_R
 

@@ -23,10 +23,10 @@ from pathlib import Path
 
 import numpy as np
 
-from flose.data.bop import BopDataset
+from flose.io.bop import BopDataset
 from flose.eval.metrics import mssd
 from flose.geometry.symmetry import symmetry_transformations
-from flose.pipeline import PoseEstimator
+from flose.inference.estimator import PoseEstimator
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_pipeline import collect, gt_lookup, score  # noqa: E402
@@ -159,7 +159,7 @@ def main():
     a.out.mkdir(parents=True, exist_ok=True)
     ds_root = a.dataset
     if ds_root is None and "synthetic" in a.sets:
-        from flose.data.synth import generate_dataset
+        from flose.synth import generate_dataset
 
         ds_root = a.out / "synth"
         if not (ds_root / "test").is_dir():

@@ -4,7 +4,7 @@
 
 What the pipeline does with H hypotheses per object: every object of an image has H ICP problems (the same
 observed points T, different starting poses) against its own model. Problems here: a built-in object seen from
-600-900 mm (N visible points with 0.5 mm noise, ``flose.registration.synthetic.make_problem``), H starts each
+600-900 mm (N visible points with 0.5 mm noise, ``tests.helpers.synthetic_problems.make_problem``), H starts each
 rotated by 3-40 deg about the object's centre and shifted by up to 20 mm from the true pose (the spread of the
 RANSAC poses of a weak flow). Reported: milliseconds per problem (best of 3 repeats) one at a time and batched,
 their ratio, mean ICP iterations, target points KD-queried per iteration (the rest reuse their candidates), and
@@ -20,10 +20,10 @@ import time
 
 import numpy as np
 
-from flose.data.objects import builtin_objects
+from flose.synth.objects import builtin_objects
 from flose.geometry.rigid import axis_angle_to_R, compose
 from flose.registration import IcpJob, ModelIndex, SolverParams, icp, icp_batch
-from flose.registration.synthetic import make_problem
+from tests.helpers.synthetic_problems import make_problem
 
 
 def main() -> None:

@@ -28,11 +28,11 @@ from pathlib import Path
 
 import numpy as np
 
-from flose.data.bop import BopDataset, write_results_csv
-from flose.data.types import Estimate
+from flose.io.bop import BopDataset, write_results_csv
+from flose.types import Estimate
 from flose.eval.evaluate import evaluate_results
-from flose.pipeline import OracleFlowEstimator, PoseEstimator
-from flose.predict import _image_requests
+from flose.inference.estimator import OracleFlowEstimator, PoseEstimator
+from flose.inference.runners import _image_requests
 from flose.registration import solve_pose_batch
 
 TAUS = (0.005, 0.01, 0.02, 0.03, 0.05, 0.10)
@@ -196,7 +196,7 @@ def main():
     a.out.mkdir(parents=True, exist_ok=True)
     ds_root = a.dataset
     if ds_root is None:
-        from flose.data.synth import generate_dataset
+        from flose.synth import generate_dataset
 
         ds_root = a.out / "synth"
         if not (ds_root / "test").is_dir():

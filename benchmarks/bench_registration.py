@@ -2,7 +2,7 @@
 
     python benchmarks/bench_registration.py [--trials 50] [--objects 1,6,7] [--out results.json] [--quick]
 
-Problems (flose.registration.synthetic): a random pose of a built-in asymmetric object (drill 196 mm,
+Problems (tests.helpers.synthetic_problems): a random pose of a built-in asymmetric object (drill 196 mm,
 bracket 156 mm, bunny 102 mm) seen from the camera origin at 600-900 mm; N = 1024 observed points of the
 visible surface (0.5 mm sensor noise); correspondences T_hat = true model point + 1 mm noise, a fraction of
 them replaced by random points of the model surface (wrong correspondences that still lie on the object);
@@ -26,11 +26,11 @@ import time
 import numpy as np
 import torch
 
-from flose.data.objects import builtin_objects
+from flose.synth.objects import builtin_objects
 from flose.geometry.rigid import axis_angle_to_R, compose
 from flose.registration import (ModelIndex, SolverParams, fpfh_ransac_icp, icp, o3d_icp, o3d_ransac, ransac,
                                 ransac_batch, solve_pose)
-from flose.registration.synthetic import make_problem, pose_errors
+from tests.helpers.synthetic_problems import make_problem, pose_errors
 
 ROT_OK, TR_OK = 2.0, 2.0
 

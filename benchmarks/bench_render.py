@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from flose.data.bop import BopDataset
+from flose.io.bop import BopDataset
 from flose.geometry.camera import sphere_bbox
 from flose.geometry.render import Renderer
 

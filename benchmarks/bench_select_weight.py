@@ -28,10 +28,10 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_pipeline import collect, gt_lookup  # noqa: E402
 
-from flose.data.bop import BopDataset
+from flose.io.bop import BopDataset
 from flose.eval.metrics import mssd
 from flose.geometry.symmetry import symmetry_transformations
-from flose.pipeline import PoseEstimator
+from flose.inference.estimator import PoseEstimator
 
 WEIGHTS = (0.0, 0.1, 0.25, 0.5, 1.0, 2.0, 4.0)
 

@@ -1,4 +1,4 @@
-"""Throughput of the synthetic BOP generator (flose.data.synth) at 640 x 480.
+"""Throughput of the synthetic BOP generator (flose.synth) at 640 x 480.
 
     python benchmarks/bench_synth.py [--scenes 2] [--images 10] [--width 640 --height 480] [--out DIR]
 
@@ -13,7 +13,7 @@ import os
 import tempfile
 import time
 
-from flose.data.synth import SynthConfig, generate_dataset
+from flose.synth import SynthConfig, generate_dataset
 
 
 def main() -> None:
@@ -30,7 +30,7 @@ def main() -> None:
     splits = tuple(s for s in args.splits.split(",") if s)
     with tempfile.TemporaryDirectory() as tmp:
         out = args.out or os.path.join(tmp, "synth")
-        import flose.data.objects  # noqa: F401  (imports outside the timing)
+        import flose.synth.objects  # noqa: F401  (imports outside the timing)
         import open3d  # noqa: F401
         import trimesh  # noqa: F401
 

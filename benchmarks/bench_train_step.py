@@ -19,7 +19,7 @@ import torch
 
 from flose.config import FloseConfig
 from flose.model import FloseModel
-from flose.train import TrainData
+from flose.training import TrainData
 
 
 def _mean_s(f, n: int) -> float:

@@ -111,7 +111,7 @@ def poisson_mesh(points_mm: np.ndarray, normals: np.ndarray, obj_id: int):
     """ObjectModel (mm) from oriented points: Open3D screened Poisson (depth 8), low-density fringe removed."""
     import open3d as o3d
 
-    from flose.data.types import ObjectModel
+    from flose.types import ObjectModel
 
     pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points_mm))
     pc.normals = o3d.utility.Vector3dVector(normals)
@@ -162,8 +162,8 @@ def virtual_view(scan_mm, view_dir, rng, width=640, height=480):
 def run_flose(a, pairs, rng) -> list[dict]:
     from scipy.spatial import cKDTree
 
-    from flose.data.types import Camera
-    from flose.pipeline import OracleFlowEstimator, PoseEstimator, PoseRequest
+    from flose.types import Camera
+    from flose.inference.estimator import OracleFlowEstimator, PoseEstimator, PoseRequest
 
     kw = dict(steps=a.steps, hypotheses=a.hypotheses, select="depth", threads=1, points=a.points, refine=a.refine,
               allow_unseen=True)

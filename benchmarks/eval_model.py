@@ -27,7 +27,8 @@ from pathlib import Path
 import torch
 
 from flose.features.overlap import feature_partners, overlap_f1
-from flose.train import TrainData, load_model
+from flose.checkpoint import load_checkpoint
+from flose.training import TrainData
 
 TAUS = (0.005, 0.01, 0.02, 0.03, 0.05, 0.10)
 
@@ -86,7 +87,7 @@ def main():
     ap.add_argument("--out", type=Path, default=None)
     a = ap.parse_args()
     torch.set_num_threads(1)
-    model, cfg = load_model(a.run)
+    model, cfg = load_checkpoint(a.run)
     data = TrainData(cfg, a.dataset, a.split, a.run, progress=False)
     steps = [int(k) for k in a.steps.split(",")]
     res = {"run": str(a.run), "n_samples": a.n, "val_instances": len(data.val_idx),

@@ -12,7 +12,10 @@ import json
 import shutil
 from pathlib import Path
 
-from flose.data.objects import builtin_objects, compute_model_info, model_info_to_json, save_ply
+from flose.geometry.mesh import compute_model_info
+from flose.io.bop import model_info_to_json
+from flose.io.mesh import save_ply
+from flose.synth.objects import builtin_objects
 
 EXTRA = (("lmo", 5, 8), ("tyol", 19, 9))
 

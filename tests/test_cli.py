@@ -48,8 +48,8 @@ def test_check_finds_unit_and_camera_problems(tiny, tmp_path, capsys):
 
 
 def test_evaluate_perfect_results_scores_one(tiny, tmp_path, capsys):
-    from flose.data.bop import BopDataset, write_results_csv
-    from flose.data.types import Estimate
+    from flose.io.bop import BopDataset, write_results_csv
+    from flose.types import Estimate
 
     ds = BopDataset(tiny)
     ests = [Estimate(t.scene_id, t.im_id, t.obj_id, 1.0, g.R, g.t, 0.5)

@@ -3,7 +3,7 @@
 import json
 
 from flose.cli import main
-from flose.pipeline import DEFAULT_CHECKPOINT
+from flose.inference.estimator import DEFAULT_CHECKPOINT
 
 from conftest import SHARED
 

@@ -14,14 +14,14 @@ import pytest
 
 from flose.cli import main
 from flose.config import FloseConfig
-from flose.data.bop import BopDataset, read_results_csv
-from flose.data.io import write_json, write_png
-from flose.data.synth import SynthConfig, generate_dataset
+from flose.io.bop import BopDataset, read_results_csv
+from flose.io.files import write_json, write_png
+from flose.synth import SynthConfig, generate_dataset
 from flose.errors import FloseInputError
 from flose.eval.evaluate import evaluate_results
-from flose.pipeline import OracleFlowEstimator, PoseEstimator, PoseRequest, mask_from_box, mesh_fingerprint
-from flose.predict import load_example, predict_dataset, predict_example, write_example
-from flose.train import train
+from flose.inference.estimator import OracleFlowEstimator, PoseEstimator, PoseRequest, mask_from_box, mesh_fingerprint
+from flose.inference.runners import load_example, predict_dataset, predict_example, write_example
+from flose.training import train
 
 
 @pytest.fixture(scope="module")
@@ -168,7 +168,7 @@ def test_request_without_mask_or_depth_points_fails_per_object(setup):
 
 
 def test_exported_checkpoint_is_half_size_and_predicts(setup, tmp_path):
-    from flose.train import export_checkpoint
+    from flose.checkpoint import export_checkpoint
 
     data, run = setup
     sizes = export_checkpoint(run, tmp_path / "ck")

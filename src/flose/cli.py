@@ -13,7 +13,20 @@ from typing import Optional
 import numpy as np
 import typer
 
+from flose.checkpoint import export_checkpoint
+from flose.config import FloseConfig
+from flose.demo import run_demo
 from flose.errors import FloseInputError
+from flose.eval.evaluate import evaluate_results, print_scores
+from flose.geometry.render import Renderer
+from flose.inference.estimator import PoseEstimator
+from flose.inference.runners import predict_dataset, predict_example
+from flose.io.bop import BopDataset, read_results_csv
+from flose.io.check import check_dataset
+from flose.io.files import write_json, write_png
+from flose.synth import SynthConfig, generate_dataset
+from flose.training import train as run_train
+from flose.viz import overlay_poses, side_by_side
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="Flose: 6D object pose estimation by conditional flow matching, with BOP tools.")
@@ -38,8 +51,6 @@ def synth(
     overwrite: bool = typer.Option(False, "--overwrite", help="replace existing split folders"),
 ):
     """Write a complete synthetic BOP dataset (train_pbr-like and test splits)."""
-    from flose.data.synth import SynthConfig, generate_dataset
-
     cfg = SynthConfig(width=width, height=height)
     stats = generate_dataset(out, models_dir=models, scenes=scenes, images_per_scene=images_per_scene, seed=seed,
                              splits=tuple(s for s in splits.split(",") if s), config=cfg, overwrite=overwrite)
@@ -58,9 +69,6 @@ def evaluate(
     targets: str = typer.Option("test_targets_bop19.json", "--targets", help="targets file name in the dataset root"),
 ):
     """Score a results CSV with the BOP 2019 protocol (VSD, MSSD, MSPD, AR)."""
-    from flose.data.io import write_json
-    from flose.eval.evaluate import evaluate_results, print_scores
-
     t0 = time.perf_counter()
     scores = evaluate_results(dataset, split, results, targets_filename=targets, progress=True)
     scores["eval_seconds"] = time.perf_counter() - t0
@@ -78,8 +86,6 @@ def check(
     max_images: int = typer.Option(20, "--max-images", help="images per split whose pixels are checked (0 = all)"),
 ):
     """Validate a BOP dataset (files, keys, units, K) and optionally a results CSV."""
-    from flose.data.check import check_dataset
-
     rep = check_dataset(dataset, splits=split.split(",") if split else None, results=results,
                         max_images=max_images or None)
     c = _console()
@@ -108,11 +114,6 @@ def show(
     both: bool = typer.Option(False, "--both", help="GT and estimates side by side"),
 ):
     """Write a PNG of one image with GT (or estimated) poses overlaid."""
-    from flose.data.bop import BopDataset, read_results_csv
-    from flose.data.io import write_png
-    from flose.geometry.render import Renderer
-    from flose.viz import overlay_poses, side_by_side
-
     ds = BopDataset(dataset)
     fr = ds.frame(split, scene, image)
     gt_poses = [(g.obj_id, g.R, g.t, None) for g in fr.gts]
@@ -160,9 +161,6 @@ def train(
 ):
     """Train the overlap encoder (phase 1) and the flow model (phase 2); one loop for CPU, GPU and torchrun DDP."""
     from dataclasses import replace
-
-    from flose.config import FloseConfig
-    from flose.train import train as run_train
 
     if threads:
         import torch
@@ -230,10 +228,6 @@ def predict(
     device: str = typer.Option("cpu", "--device"),
 ):
     """Estimate poses: a BOP split -> results CSV (`flose evaluate` scores it), or one example folder -> pose JSON."""
-    from flose.data.io import write_json
-    from flose.pipeline import PoseEstimator
-    from flose.predict import predict_dataset, predict_example
-
     if (dataset is None) == (input_dir is None):
         raise FloseInputError(None, "pass exactly one of --dataset and --input", "--dataset DIR --out FILE.csv, or --input DIR --out OUT_DIR")
     est = PoseEstimator(checkpoint, steps=steps, solver=solver, hypotheses=hypotheses, select=select, device=device, threads=threads,
@@ -261,8 +255,6 @@ def export(
     fp32: bool = typer.Option(False, "--fp32", help="keep float32 weights (default: float16, half the size)"),
 ):
     """Write an inference-only checkpoint (weights, config, PCA basis, object fingerprints) from a run."""
-    from flose.train import export_checkpoint
-
     sizes = export_checkpoint(run, out, half=not fp32)
     _console().print(f"exported to {out}: " + ", ".join(f"{k} {v / 1e6:.2f} MB" for k, v in sizes.items()))
 
@@ -288,8 +280,6 @@ def demo(
 
     Defaults: the most accurate setting measured for the packaged checkpoint (README, "Dense refinement and turned
     hypotheses"); --paper runs the paper's inference settings."""
-    from flose.demo import run_demo
-
     if paper:
         steps, hypotheses, select, points, refine = 10, 1, "fitness", None, 0
 

@@ -22,7 +22,7 @@ Flow time (used from the model issue on)
 
 Normalisation (model issue on)
     Point clouds fed to the networks are centred and divided by the object diameter; the inverse
-    is applied in exactly one place (``flose.data.samples``).
+    is applied in exactly one place (``flose.samples``).
 """
 
 from __future__ import annotations

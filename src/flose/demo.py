@@ -1,7 +1,7 @@
 """The embedded default run (``flose demo``): no downloads, a few minutes on a 2-core CPU.
 
 1. ``flose synth`` a small test split of the built-in objects (a seed the training data never used);
-2. estimate every target with the packaged checkpoint (:data:`flose.pipeline.DEFAULT_CHECKPOINT`; GT
+2. estimate every target with the packaged checkpoint (:data:`flose.inference.estimator.DEFAULT_CHECKPOINT`; GT
    ``mask_visib`` masks), write the BOP results CSV, score it with the BOP 2019 protocol, print AR and the
    per-stage seconds per object, write overlays;
 3. the same on the real images in ``../shared/data/real/`` when present (LM-O object 5, the TYO-L basket):
@@ -14,6 +14,13 @@ import time
 from pathlib import Path
 
 import numpy as np
+from flose.errors import FloseInputError
+from flose.eval.evaluate import evaluate_results, print_scores
+from flose.inference.estimator import PoseEstimator
+from flose.inference.runners import predict_dataset
+from flose.io.bop import BopDataset
+from flose.io.files import write_json
+from flose.synth import generate_dataset
 
 REAL_SETS = {"lmo": "real LM-O image, object 5 (can)", "tyol": "real TYO-L-like image, object 19 (basket)"}
 
@@ -24,11 +31,6 @@ def _stage_line(m: dict) -> str:
 
 
 def _run_split(c, est, data: Path, out: Path, name: str, overlays: bool = True) -> dict:
-    from flose.data.bop import BopDataset
-    from flose.data.io import write_json
-    from flose.eval.evaluate import evaluate_results, print_scores
-    from flose.predict import predict_dataset
-
     csv = out / f"flose_{name}-test.csv"
     summary = predict_dataset(est, data, "test", csv, progress=False, resume=False,
                               overlays_dir=(out / f"overlays_{name}") if overlays else None)
@@ -58,9 +60,6 @@ def run_demo(out: Path, seed: int = 0, scenes: int = 3, images_per_scene: int = 
              refine: int = 0, flips: bool = True) -> dict:
     from rich.console import Console
 
-    from flose.data.synth import generate_dataset
-    from flose.pipeline import PoseEstimator
-
     c = console or Console()
     out = Path(out)
     t0 = time.perf_counter()
@@ -87,7 +86,6 @@ def run_demo(out: Path, seed: int = 0, scenes: int = 3, images_per_scene: int = 
         try:
             report[name] = _run_split(c, est, d, out, name)
         except Exception as exc:  # noqa: BLE001 - the demo reports and goes on
-            from flose.errors import FloseInputError
 
             if not isinstance(exc, FloseInputError):
                 raise
@@ -97,7 +95,6 @@ def run_demo(out: Path, seed: int = 0, scenes: int = 3, images_per_scene: int = 
     report["settings"] = {"checkpoint": str(est.run_dir), "steps": steps, "solver": est.solver, "hypotheses": hypotheses,
                           "select": select, "points": est.n_points, "refine": refine, "flips": flips,
                           "threads": threads}
-    from flose.data.io import write_json
 
     write_json(out / "demo_report.json", report)
     c.print(f"demo total {total:.1f} s; overlays in {out}/overlays_*/, report {out / 'demo_report.json'}")

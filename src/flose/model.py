@@ -12,7 +12,7 @@ import torch
 from torch import nn
 
 from flose.config import FloseConfig
-from flose.data.samples import PointSample
+from flose.samples import PointSample
 from flose.features.overlap import OverlapEncoder, correspondence_loss, overlap_loss
 from flose.flow.cfm import cfm_loss, euler_sample, loss_weight, noise_like, sample_time
 from flose.flow.dit import FlowCondition, FlowDiT

@@ -5,9 +5,9 @@ import pytest
 from PIL import Image
 
 from conftest import shared_path
-from flose.data.bop import BopDataset, parse_camera, read_detections, read_results_csv, write_results_csv
-from flose.data.io import read_depth
-from flose.data.types import Estimate
+from flose.io.bop import BopDataset, parse_camera, read_detections, read_results_csv, write_results_csv
+from flose.io.files import read_depth
+from flose.types import Estimate
 from flose.errors import FloseInputError
 from flose.geometry.rigid import random_rotation
 
@@ -139,19 +139,19 @@ def test_malformed_json_names_file(tmp_path):
 
 
 def test_mesh_without_faces_rejected(tmp_path):
-    from flose.data.mesh import load_model
+    from flose.io.mesh import load_mesh
 
     p = tmp_path / "pc.ply"
     p.write_text("ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\nend_header\n0 0 0\n1 0 0\n0 1 0\n")
     with pytest.raises(FloseInputError, match="no faces"):
-        load_model(p)
+        load_mesh(p)
 
 
 def test_atomic_writes_get_normal_permissions(tmp_path):
     import os
     import stat
 
-    from flose.data.io import atomic_write_bytes
+    from flose.io.files import atomic_write_bytes
 
     atomic_write_bytes(tmp_path / "a.bin", b"x")
     um = os.umask(0)

@@ -1,4 +1,4 @@
-"""Tests of the built-in procedural objects (flose.data.objects).
+"""Tests of the built-in procedural objects (flose.synth.objects).
 
 Geometry checks use exact closest points on the triangle surface (Open3D RaycastingScene), so a
 symmetry is tested against the surface, not just against the vertex set.
@@ -17,14 +17,11 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial.distance import cdist
 
-from flose.data import objects as objmod
-from flose.data.objects import (
-    BUILTIN_NAMES,
-    builtin_objects,
-    compute_model_info,
-    model_info_to_json,
-    save_ply,
-)
+from flose.geometry.mesh import compute_model_info
+from flose.io.bop import model_info_to_json
+from flose.io.mesh import save_ply
+from flose.synth import objects as objmod
+from flose.synth.objects import BUILTIN_NAMES, builtin_objects
 
 o3d = pytest.importorskip("open3d")
 

@@ -2,8 +2,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from flose.data.samples import Augment, Normalisation, QuerySet, lift_target, make_sample
-from flose.data.types import ObjectModel
+from flose.samples import Augment, Normalisation, QuerySet, lift_target, make_sample
+from flose.types import ObjectModel
 from flose.errors import FloseInputError
 from flose.geometry.render import Renderer
 from flose.geometry.rigid import axis_angle_to_R, transform

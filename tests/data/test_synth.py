@@ -1,4 +1,4 @@
-"""Synthetic BOP datasets (flose.data.synth): format, annotation consistency, sensor realism, determinism."""
+"""Synthetic BOP datasets (flose.synth): format, annotation consistency, sensor realism, determinism."""
 
 import json
 from pathlib import Path
@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 import trimesh
 
-from flose.data.bop import BopDataset
-from flose.data.io import encode_png
-from flose.data.synth import SynthConfig, generate_dataset
+from flose.io.bop import BopDataset
+from flose.io.files import encode_png
+from flose.synth import SynthConfig, generate_dataset
 from flose.errors import FloseInputError
 from flose.geometry.render import Renderer
 
@@ -194,7 +194,7 @@ def test_targets_respect_min_visibility(synth):
 
 
 def test_symmetries_in_models_info(synth):
-    from flose.data.objects import builtin_objects
+    from flose.synth.objects import builtin_objects
 
     root, _ = synth
     info = json.loads((root / "models" / "models_info.json").read_text())

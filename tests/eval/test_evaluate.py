@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 from conftest import shared_path
-from flose.data.bop import BopDataset, read_results_csv, write_results_csv
-from flose.data.io import read_depth
-from flose.data.types import Estimate
+from flose.io.bop import BopDataset, read_results_csv, write_results_csv
+from flose.io.files import read_depth
+from flose.types import Estimate
 from flose.eval.evaluate import BOP_RENDER_PIXEL_OFFSET, evaluate_results
 from flose.geometry.camera import sphere_bbox
 from flose.geometry.render import Renderer

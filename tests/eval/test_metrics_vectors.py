@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from flose.conventions import MSSD_CORRECT_TH, VSD_DELTA_MM, VSD_TAUS
-from flose.data.types import Estimate, Symmetries, Target
+from flose.types import Estimate, Symmetries, Target
 from flose.errors import FloseInputError
 from flose.eval import metrics as M
 from flose.eval.bop19 import (

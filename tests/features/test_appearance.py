@@ -5,7 +5,7 @@ import importlib.util
 import numpy as np
 import pytest
 
-from flose.data.types import ObjectModel
+from flose.types import ObjectModel
 from flose.errors import FloseInputError
 from flose.features.appearance import (
     AppearanceBackend,

@@ -1,7 +1,7 @@
 import numpy as np
 import trimesh
 
-from flose.data.types import ObjectModel
+from flose.types import ObjectModel
 from flose.geometry.camera import depth_to_points, project
 from flose.geometry.pointcloud import (estimate_normals, farthest_point_sampling, resample_indices, sample_surface,
                                        voxel_subsample)

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from conftest import shared_path
-from flose.data.mesh import load_model
-from flose.data.io import read_mask
+from flose.io.mesh import load_mesh
+from flose.io.files import read_mask
 from flose.geometry.camera import depth_to_points, project, sphere_bbox
 from flose.geometry.render import Renderer
 from flose.geometry.rigid import axis_angle_to_R, transform
@@ -14,7 +14,7 @@ from flose.geometry.rigid import axis_angle_to_R, transform
 @pytest.fixture(scope="module")
 def lmo():
     root = shared_path("data", "real", "lmo")
-    m = load_model(root / "models" / "obj_000005.ply", 5)
+    m = load_mesh(root / "models" / "obj_000005.ply", 5)
     gt = json.load(open(root / "test/000002/scene_gt.json"))["3"][0]
     cam = json.load(open(root / "test/000002/scene_camera.json"))["3"]
     K = np.array(cam["cam_K"]).reshape(3, 3)
@@ -57,7 +57,7 @@ def test_window_equals_full_crop_and_geometry(lmo):
 def test_zbuffer_two_objects_and_plane():
     import trimesh
 
-    from flose.data.types import ObjectModel
+    from flose.types import ObjectModel
 
     box = trimesh.creation.box((40, 40, 40))
     a = ObjectModel(1, np.asarray(box.vertices, float), np.asarray(box.faces))
@@ -83,7 +83,7 @@ def test_zbuffer_two_objects_and_plane():
 def test_pixel_offset_shifts_projection():
     import trimesh
 
-    from flose.data.types import ObjectModel
+    from flose.types import ObjectModel
 
     box = trimesh.creation.box((40, 40, 40))
     a = ObjectModel(1, np.asarray(box.vertices, float), np.asarray(box.faces))

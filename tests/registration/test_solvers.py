@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 import torch
 
-from flose.data.objects import builtin_objects
+from flose.synth.objects import builtin_objects
 from flose.geometry.rigid import axis_angle_to_R, compose, random_rotation, rotation_angle_deg
 from flose.registration import (ModelIndex, SolverParams, available_methods, fpfh_ransac_icp, icp, icp_batch, IcpJob, kabsch_batched,
                                 kabsch_triplets, o3d_icp, ransac, ransac_batch, solve_pose, solve_pose_batch)
-from flose.registration.synthetic import make_problem, pose_errors
+from tests.helpers.synthetic_problems import make_problem, pose_errors
 
 CORR_METHODS = ["svd", "svd+icp", "ransac", "ransac+icp", "o3d-ransac", "o3d-ransac+o3d-icp", "ransac+o3d-icp"]
 FAST_O3D = SolverParams(ransac_iterations=100)  # Open3D's RANSAC costs ~1 ms per hypothesis
@@ -256,7 +256,7 @@ def test_degenerate_inputs_are_flagged_not_crashing():
 
 
 def test_units_fraction_of_diameter_and_normalised_inputs(objects):
-    from flose.data.samples import Normalisation
+    from flose.samples import Normalisation
 
     pr = make_problem(objects[7], np.random.default_rng(11), n=1024, outlier_frac=0.5)
     ref = solve_pose(pr.T, pr.T_hat, pr.Q, "ransac+icp")

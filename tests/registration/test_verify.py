@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from flose.data.objects import builtin_objects
+from flose.synth.objects import builtin_objects
 from flose.geometry.render import ModelScene, Renderer
 from flose.geometry.rigid import axis_angle_to_R
 from flose.registration.verify import DepthObservation, depth_consistency

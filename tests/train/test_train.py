@@ -11,8 +11,9 @@ import torch
 import torch.multiprocessing as mp
 
 from flose.config import FloseConfig
-from flose.data.synth import SynthConfig, generate_dataset
-from flose.train import load_model, load_safetensors, train
+from flose.synth import SynthConfig, generate_dataset
+from flose.checkpoint import load_checkpoint, load_safetensors
+from flose.training import train
 
 
 @pytest.fixture(scope="module")
@@ -41,7 +42,7 @@ def test_train_writes_a_usable_run_dir(data, tmp_path):
               "metrics_encoder.csv", "metrics_flow.csv", "train_state/encoder.safetensors"):
         assert (run / f).is_file(), f
     assert rep["encoder"]["steps"] == 4 and rep["flow"]["steps"] == 4
-    model, cfg = load_model(run)
+    model, cfg = load_checkpoint(run)
     assert cfg == _cfg()
     enc = load_safetensors(run / "encoder.safetensors")
     _same({k: v for k, v in model.encoder.state_dict().items()}, enc)
@@ -63,7 +64,7 @@ def test_encoder_correspondence_term_is_trained_and_logged(data, tmp_path):
     assert abs(float(r["loss"]) - (float(r["loss_bce"]) + 0.5 * float(r["loss_match"]))) < 1e-4 * float(r["loss"])
     assert "val_match10" in rows[0] and "val_loss_match" in rows[0]
     # without the term the loss is the BCE alone (the paper)
-    from flose.train import TrainData
+    from flose.training import TrainData
 
     b = TrainData(cfg, data, "train_pbr", run, progress=False).batch("encoder", 0, range(2), "cpu")
     m = FloseModel(base).eval()
@@ -162,18 +163,18 @@ def test_flow_phase_uses_the_runs_encoder_and_the_command_lines_flow(data, tmp_p
     saved = json.loads((run / "config.json").read_text())
     assert saved["flow"]["param"] == "edm" and saved["train"]["lr_flow"] == 1e-4
     assert FloseConfig.from_dict(saved).encoder == cfg.encoder
-    model, c = load_model(run)
+    model, c = load_checkpoint(run)
     assert c.flow.param == "edm"
 
 
 def test_lr_schedule_follows_the_progress_of_a_time_budget():
-    from flose.train import _lr_factor
+    from flose.training.trainer import lr_factor
 
     total, warm = 1000, 10
-    assert _lr_factor(500, total, warm, "cosine") == pytest.approx(_lr_factor(500, total, warm, "cosine", progress=0.0))
-    assert _lr_factor(100, total, warm, "cosine", progress=1.0) == pytest.approx(0.01)  # the tail, 100 steps in
-    assert _lr_factor(100, total, warm, "cosine", progress=0.5) < _lr_factor(100, total, warm, "cosine")
-    assert _lr_factor(5, total, warm, "cosine", progress=0.9) == pytest.approx(0.6)  # warm-up stays step-based
+    assert lr_factor(500, total, warm, "cosine") == pytest.approx(lr_factor(500, total, warm, "cosine", progress=0.0))
+    assert lr_factor(100, total, warm, "cosine", progress=1.0) == pytest.approx(0.01)  # the tail, 100 steps in
+    assert lr_factor(100, total, warm, "cosine", progress=0.5) < lr_factor(100, total, warm, "cosine")
+    assert lr_factor(5, total, warm, "cosine", progress=0.9) == pytest.approx(0.6)  # warm-up stays step-based
 
 
 def test_max_minutes_anneals_a_long_schedule_and_the_stop_is_final(data, tmp_path):

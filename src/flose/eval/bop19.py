@@ -53,7 +53,7 @@ from flose.conventions import (
     VSD_DELTA_MM,
     VSD_TAUS,
 )
-from flose.data.types import Target
+from flose.types import Target
 from flose.eval import metrics
 
 __all__ = [
@@ -144,7 +144,7 @@ def _n_top_curr(n_top: int, inst_count: int) -> int | None:
 def select_top_estimates(targets: Iterable[Target], estimates: Sequence, n_top: int = -1) -> list[tuple[int, object]]:
     """The estimates BOP evaluates (``eval_calc_errors.py``), as ``(est_id, estimate)`` pairs.
 
-    estimates: any objects with ``scene_id, im_id, obj_id, score`` (e.g. :class:`flose.data.types.
+    estimates: any objects with ``scene_id, im_id, obj_id, score`` (e.g. :class:`flose.types.
     Estimate`), in results-file order. est_id = the estimate's index among those of the same
     (scene, im, obj) in that order. Estimates of a (scene, im, obj) that is not a target are
     dropped; per target the ``n_top`` best (see module doc; -1 = inst_count) by score are kept,

@@ -19,9 +19,9 @@ from pathlib import Path
 import numpy as np
 
 from flose.conventions import VSD_DELTA_MM, VSD_TAUS
-from flose.data.bop import BopDataset, read_results_csv
-from flose.data.io import read_depth
-from flose.data.types import Estimate
+from flose.io.bop import BopDataset, read_results_csv
+from flose.io.files import read_depth
+from flose.types import Estimate
 from flose.eval import bop19, metrics
 from flose.errors import FloseInputError
 from flose.geometry.camera import sphere_bbox

@@ -30,6 +30,7 @@ import math
 from collections.abc import Callable, Sequence
 
 import numpy as np
+from flose.geometry.camera import sphere_bbox
 
 __all__ = [
     "mssd",
@@ -587,8 +588,6 @@ def projected_sphere_roi(K, centres, radius: float, width: int, height: int, pad
     (the one implementation). Pass the model's bounding radius about its origin (the largest vertex norm),
     not diameter / 2. None if every window is empty.
     """
-    from flose.geometry.camera import sphere_bbox
-
     wins = [sphere_bbox(c, radius, _R(K), int(width), int(height), margin=pad)
             for c in np.asarray(centres, dtype=np.float64).reshape(-1, 3)]
     wins = [w for w in wins if w is not None]

@@ -81,8 +81,11 @@ from typing import Callable, NamedTuple, Protocol, Sequence, runtime_checkable
 
 import numpy as np
 
-from flose.data.types import ObjectModel
 from flose.errors import FloseInputError
+from flose.geometry.mesh import hash_arrays, mesh_content_hash
+from flose.geometry.render import Light, Renderer
+from flose.geometry.rigid import axis_angle_to_R, look_at
+from flose.types import ObjectModel
 
 __all__ = [
     "AppearanceBackend",
@@ -477,8 +480,6 @@ def _bounding_sphere(model: ObjectModel) -> tuple[np.ndarray, float]:
 
 def query_views(model: ObjectModel, settings: ViewSettings, image_size: int) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, int]]:
     """The viewpoints of :func:`query_features`: [(K (3,3), R (3,3), t (3,) mm, light index), ...]."""
-    from flose.geometry.rigid import axis_angle_to_R, look_at
-
     c, r = _bounding_sphere(model)
     d = settings.distance * r
     S = int(image_size)
@@ -505,23 +506,6 @@ class QueryFeatures(NamedTuple):
     @property
     def n_unseen(self) -> int:
         return int((self.counts == 0).sum())
-
-
-def _hash_arrays(*arrays) -> str:
-    h = hashlib.sha256()
-    for a in arrays:
-        if a is None:
-            h.update(b"none")
-            continue
-        a = np.ascontiguousarray(a)
-        h.update(str((a.dtype.str, a.shape)).encode())
-        h.update(a.tobytes())
-    return h.hexdigest()
-
-
-def _model_hash(model: ObjectModel) -> str:
-    return _hash_arrays(np.asarray(model.vertices, np.float64), np.asarray(model.faces, np.int64),
-                        model.vertex_colors, model.uv, model.texture)
 
 
 def _default_radius(points: np.ndarray) -> float:
@@ -558,7 +542,7 @@ def query_features(backend: AppearanceBackend | str, model: ObjectModel, points:
     path = key = None
     if cache_dir is not None:
         key = json.dumps({
-            "v": 1, "obj_id": int(model.obj_id), "model": _model_hash(model), "points": _hash_arrays(points),
+            "v": 1, "obj_id": int(model.obj_id), "model": mesh_content_hash(model), "points": hash_arrays(points),
             "backend": backend.cache_key, "settings": {**asdict(settings), "image_size": S},
         }, sort_keys=True)
         digest = hashlib.sha256(key.encode()).hexdigest()[:20]
@@ -578,7 +562,6 @@ def _compute_query_features(backend, model, points, settings: ViewSettings, S: i
     import torch
     from scipy.spatial import cKDTree
 
-    from flose.geometry.render import Light, Renderer
 
     if renderer is None or not renderer.has(model.obj_id):
         renderer = Renderer([model])
@@ -701,6 +684,14 @@ class PCAProjector:
         self.components_: np.ndarray | None = None  # (k, G)
         self.explained_variance_: np.ndarray | None = None  # (k,)
 
+    @classmethod
+    def from_arrays(cls, n_components: int, mean: np.ndarray, components: np.ndarray,
+                    explained_variance: np.ndarray, pad: bool = True) -> "PCAProjector":
+        """A fitted projector from its arrays: mean (G,), components (k, G), explained_variance (k,)."""
+        p = cls(n_components, pad)
+        p.mean_, p.components_, p.explained_variance_ = mean, components, explained_variance
+        return p
+
     @property
     def out_dim(self) -> int:
         if self.pad or self.components_ is None:
@@ -755,8 +746,5 @@ class PCAProjector:
 
         with safe_open(str(path), framework="numpy") as f:
             meta = f.metadata() or {}
-            p = cls(int(meta.get("n_components", 64)), meta.get("pad", "True") == "True")
-            p.mean_ = f.get_tensor("mean")
-            p.components_ = f.get_tensor("components")
-            p.explained_variance_ = f.get_tensor("explained_variance")
-        return p
+            return cls.from_arrays(int(meta.get("n_components", 64)), f.get_tensor("mean"), f.get_tensor("components"),
+                                   f.get_tensor("explained_variance"), meta.get("pad", "True") == "True")

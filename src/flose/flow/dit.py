@@ -56,7 +56,7 @@ API -- the two ways to call the model
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from typing import Callable
 
 import torch
@@ -65,6 +65,7 @@ from torch import Tensor, nn
 from torch.utils.checkpoint import checkpoint
 
 from .encoding import PositionalEncoder, make_flag
+from flose.flow.cfm import output_to_velocity
 
 __all__ = ["DiTConfig", "FlowCondition", "FlowDiT", "PartwiseAttention", "GlobalAttention",
            "Attention", "count_parameters", "timestep_embedding"]
@@ -459,7 +460,6 @@ class FlowDiT(nn.Module):
     def velocity_fn(self, cond: FlowCondition) -> Callable[[Tensor, Tensor], Tensor]:
         """``model_fn(x_t, t) -> v_hat`` bound to a prepared condition (for ``cfm_loss`` / ``euler_sample``)."""
 
-        from flose.flow.cfm import output_to_velocity
 
         def fn(x_t: Tensor, t: Tensor) -> Tensor:
             return output_to_velocity(self(x_t, t, cond), x_t, t, self.config.param, self.config.sigma_data)

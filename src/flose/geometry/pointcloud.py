@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from flose.data.types import ObjectModel
+from flose.types import ObjectModel
 
 
 def sample_surface(model: ObjectModel, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -24,8 +24,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from flose.data.mesh import model_color_at
-from flose.data.types import ObjectModel
+from flose.geometry.mesh import model_color_at
+from flose.types import ObjectModel
 from flose.geometry.camera import pixel_rays
 
 

@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from flose.conventions import MAX_SYM_DISC_STEP
-from flose.data.types import Symmetries
+from flose.types import Symmetries
 from flose.errors import FloseInputError
 
 __all__ = [
@@ -68,7 +68,7 @@ def symmetry_transformations(
 ) -> tuple[np.ndarray, np.ndarray]:
     """The finite set of symmetry transforms used by MSSD and MSPD (BOP toolkit order).
 
-    sym: the object's symmetry annotation (see :class:`flose.data.types.Symmetries`).
+    sym: the object's symmetry annotation (see :class:`flose.types.Symmetries`).
     max_sym_disc_step: the BOP ``max_sym_disc_step`` (0.01 for BOP 2019): a continuous
         symmetry is discretised into ``ceil(pi / max_sym_disc_step)`` steps.
 

@@ -39,9 +39,9 @@ Why (``benchmarks/bench_registration.py``, 2 CPU cores under a load average of ~
   (load average 1.2-1.8).
 """
 
-from flose.registration.batched_ransac import RansacOutput, kabsch_batched, kabsch_triplets, ransac, ransac_batch
-from flose.registration.icp_refine import IcpJob, IcpOutput, evaluate, icp, icp_batch
-from flose.registration.o3d_ref import fpfh_ransac_icp, o3d_icp, o3d_ransac
+from flose.registration.ransac import RansacOutput, kabsch_batched, kabsch_triplets, ransac, ransac_batch
+from flose.registration.icp import IcpJob, IcpOutput, evaluate, icp, icp_batch
+from flose.registration.baselines import fpfh_ransac_icp, o3d_icp, o3d_ransac
 from flose.registration.solve import (DEFAULT_METHOD, available_methods, register_initialiser, register_refiner,
                                       solve_pose, solve_pose_batch)
 from flose.registration.types import ModelIndex, PoseResult, SolverParams

@@ -25,9 +25,9 @@ from typing import Callable, Sequence
 import numpy as np
 
 from flose.geometry.rigid import kabsch
-from flose.registration import icp_refine as _icp
-from flose.registration import o3d_ref as _o3d
-from flose.registration.batched_ransac import RansacOutput, ransac_batch
+from flose.registration.icp import IcpJob, IcpOutput, evaluate, icp_batch
+from flose.registration.baselines import fpfh_ransac_icp, o3d_icp, o3d_ransac
+from flose.registration.ransac import RansacOutput, ransac_batch
 from flose.registration.types import ModelIndex, PoseResult, SolverParams, _to_numpy
 
 DEFAULT_METHOD = "ransac+icp"
@@ -158,14 +158,14 @@ def _init_ransac_batch(pbs: Sequence[Problem]) -> list[Stage]:
 
 @register_initialiser("ransac", batched=_init_ransac_batch)
 def _init_ransac(pb: Problem) -> Stage:
-    """Our batched correspondence RANSAC (:mod:`flose.registration.batched_ransac`)."""
+    """Our batched correspondence RANSAC (:mod:`flose.registration.ransac`)."""
     return _init_ransac_batch([pb])[0]
 
 
 @register_initialiser("o3d-ransac")
 def _init_o3d_ransac(pb: Problem) -> Stage:
-    """Open3D's correspondence RANSAC, then the same Kabsch refit (:func:`flose.registration.o3d_ref.o3d_ransac`)."""
-    return _stage_from_ransac(_o3d.o3d_ransac(pb.P, pb.P_hat, pb.inlier_threshold, pb.params))
+    """Open3D's correspondence RANSAC, then the same Kabsch refit (:func:`flose.registration.baselines.o3d_ransac`)."""
+    return _stage_from_ransac(o3d_ransac(pb.P, pb.P_hat, pb.inlier_threshold, pb.params))
 
 
 @register_initialiser("fpfh", correspondences=False)
@@ -173,7 +173,7 @@ def _init_fpfh(pb: Problem) -> Stage:
     """FPFH feature matching + RANSAC (Open3D), no correspondences needed (needs ``diameter``)."""
     if pb.diameter is None:
         raise ValueError("method 'fpfh' needs diameter= (voxel and feature radii are fractions of it)")
-    r = _o3d.fpfh_ransac_icp(pb.P, pb.model, pb.diameter, icp="none", params=pb.params, seed=pb.params.seed)
+    r = fpfh_ransac_icp(pb.P, pb.model, pb.diameter, icp="none", params=pb.params, seed=pb.params.seed)
     return Stage(r.R, r.t, ok=r.ok, message=r.message, iterations={"fpfh_ransac": r.iterations["ransac"]},
                  seconds={"fpfh_features": r.seconds["features"], "fpfh_ransac": r.seconds["ransac"]}, info=r.info)
 
@@ -183,33 +183,33 @@ def _init_fpfh(pb: Problem) -> Stage:
 # ------------------------------------------------------------------------------------------------
 
 
-def _stage_from_icp(pb: Problem, o: _icp.IcpOutput) -> Stage:
+def _stage_from_icp(pb: Problem, o: IcpOutput) -> Stage:
     return Stage(o.R, o.t, ok=True, message=o.message, iterations={"icp": o.iterations}, seconds={"icp": o.seconds},
                  info={"icp_converged": o.converged, "icp_mode": pb.params.icp_mode}, fitness=o.fitness, rmse=o.rmse)
 
 
 def _ref_icp_batch(pbs: Sequence[Problem], inits: Sequence[Stage]) -> list[Stage]:
-    """All problems in one :func:`flose.registration.icp_refine.icp_batch` call per parameter set."""
+    """All problems in one :func:`flose.registration.icp.icp_batch` call per parameter set."""
     out: list[Stage | None] = [None] * len(pbs)
     by_params: dict[SolverParams, list[int]] = {}
     for k, pb in enumerate(pbs):
         by_params.setdefault(pb.params, []).append(k)
     for params, ks in by_params.items():
-        jobs = [_icp.IcpJob(pbs[k].P, pbs[k].model, inits[k].R, inits[k].t, pbs[k].icp_threshold) for k in ks]
-        for k, o in zip(ks, _icp.icp_batch(jobs, params)):
+        jobs = [IcpJob(pbs[k].P, pbs[k].model, inits[k].R, inits[k].t, pbs[k].icp_threshold) for k in ks]
+        for k, o in zip(ks, icp_batch(jobs, params)):
             out[k] = _stage_from_icp(pbs[k], o)
     return out
 
 
 @register_refiner("icp", batched=_ref_icp_batch)
 def _ref_icp(pb: Problem, R: np.ndarray, t: np.ndarray) -> Stage:
-    """Our vectorised ICP (:func:`flose.registration.icp_refine.icp`)."""
+    """Our vectorised ICP (:func:`flose.registration.icp.icp`)."""
     return _ref_icp_batch([pb], [Stage(R, t)])[0]
 
 
 @register_refiner("o3d-icp")
 def _ref_o3d_icp(pb: Problem, R: np.ndarray, t: np.ndarray) -> Stage:
-    o = _o3d.o3d_icp(pb.P, pb.model, R, t, pb.params, max_distance=pb.icp_threshold)
+    o = o3d_icp(pb.P, pb.model, R, t, pb.params, max_distance=pb.icp_threshold)
     return Stage(o.R, o.t, iterations={"icp": o.iterations}, seconds={"icp": o.seconds},
                  info={"icp_mode": pb.params.icp_mode}, fitness=o.fitness, rmse=o.rmse)
 
@@ -268,7 +268,7 @@ def _finish(pb: Problem, method: str, init: Stage, ref: Stage | None, t_start: f
     if st.fitness is not None:
         fit, rmse = st.fitness, st.rmse
     elif len(pb.P) and len(pb.model):
-        fit, rmse, _, _ = _icp.evaluate(pb.P, pb.model, R, t, pb.icp_threshold, pb.params.icp_workers)
+        fit, rmse, _, _ = evaluate(pb.P, pb.model, R, t, pb.icp_threshold, pb.params.icp_workers)
     else:
         fit, rmse = 0.0, 0.0
     seconds = {**init.seconds, **(ref.seconds if ref else {}), "evaluate": time.perf_counter() - t_eval}
@@ -312,7 +312,7 @@ def solve_pose_batch(items: Sequence, method: str = DEFAULT_METHOD, *, params: S
     items: sequence of ``(T, T_hat, Q)`` or ``(T, T_hat, Q, Q_normals)`` with different N per object
     (Q may be a :class:`ModelIndex`). The initialiser and the refiner run batched when they support it
     (``ransac``: one padded batch, each object getting exactly the result it would get alone; ``icp``: one
-    :func:`flose.registration.icp_refine.icp_batch`, each problem following its own ICP rules; pass the same
+    :func:`flose.registration.icp.icp_batch`, each problem following its own ICP rules; pass the same
     ModelIndex for problems of the same object so that they share KD-tree queries).
     ``seconds`` of a batched stage are the batch time divided by the number of objects.
     """

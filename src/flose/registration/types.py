@@ -7,7 +7,7 @@ Direction and units
     The caller inverts the result for the model -> camera pose (:meth:`PoseResult.model_to_camera`).
 
     The solvers work in whatever length unit the inputs share: **millimetres** (the project's boundary
-    unit, :mod:`flose.conventions`) or the networks' **normalised units** (``flose.data.samples.Normalisation``:
+    unit, :mod:`flose.conventions`) or the networks' **normalised units** (``flose.samples.Normalisation``:
     centred, divided by the diameter). The absolute thresholds of :class:`SolverParams` are in mm; for
     normalised inputs either pass ``params.in_units(norm.scale)`` (divides every absolute length by the
     mm-per-unit scale) or give the thresholds as fractions of the diameter (``*_frac`` fields, with
@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from flose.geometry.pointcloud import estimate_normals
 from flose.geometry.rigid import invert
 
 ICP_MODES = ("point_to_point", "point_to_plane")
@@ -178,7 +179,7 @@ class PoseResult:
         return M
 
     def to_mm(self, norm) -> "PoseResult":
-        """A result computed on normalised points (``flose.data.samples.Normalisation``: target
+        """A result computed on normalised points (``flose.samples.Normalisation``: target
         ``(p - centre_t) / scale``, query ``(p - centre_q) / scale``) -> the same map in mm, camera -> model."""
         s = float(norm.scale)
         R = np.asarray(self.R, dtype=np.float64)
@@ -218,8 +219,6 @@ class ModelIndex:
         """(M,3) unit normals: the given ones, else PCA normals (Open3D, 16 neighbours) oriented away from the
         centroid (right for closed, roughly convex shapes; point-to-plane ICP does not need the orientation)."""
         if self._normals is None:
-            from flose.geometry.pointcloud import estimate_normals
-
             n = estimate_normals(self.points, k=16)
             flip = ((self.points - self.points.mean(0)) * n).sum(1) < 0
             n[flip] *= -1

@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from flose.data.types import ObjectModel
+from flose.types import ObjectModel
 from flose.errors import FloseInputError
 from flose.geometry.camera import depth_to_points
 from flose.geometry.pointcloud import estimate_normals, resample_indices, sample_surface

@@ -21,8 +21,9 @@ import time
 import numpy as np
 
 from flose.geometry.rigid import kabsch
-from flose.registration.icp_refine import IcpOutput, evaluate
-from flose.registration.batched_ransac import RansacOutput
+from flose.registration.icp import IcpOutput, evaluate
+from flose.registration.icp import icp as icp_ours  # the name `icp` is an argument of fpfh_ransac_icp
+from flose.registration.ransac import RansacOutput
 from flose.registration.types import ModelIndex, PoseResult, SolverParams, _to_numpy
 
 
@@ -93,7 +94,7 @@ def o3d_ransac(T, T_hat, threshold: float, params: SolverParams = SolverParams()
 
 def o3d_icp(T, Q, R0: np.ndarray, t0: np.ndarray, params: SolverParams = SolverParams(), *,
             max_distance: float | None = None, Q_normals: np.ndarray | None = None) -> IcpOutput:
-    """Open3D ``registration_icp`` of T against Q (arguments and result as :func:`flose.registration.icp_refine.icp`).
+    """Open3D ``registration_icp`` of T against Q (arguments and result as :func:`flose.registration.icp.icp`).
 
     Open3D stops when ``|d fitness| < icp_relative_fitness`` and ``|d rmse| < icp_relative_rmse`` (absolute
     changes), after at most ``icp_iterations``; it does not report the iteration count (``iterations`` = -1).
@@ -150,12 +151,10 @@ def fpfh_ransac_icp(T, Q, diameter: float, *, Q_normals: np.ndarray | None = Non
     view against a whole model, so it is off by default) with
     Open3D's edge-length (``edge_length_check``) and distance (``distance_factor * voxel``) checkers, at most
     ``max_iterations`` hypotheses with early stop at ``confidence``; then ICP of the full T against Q
-    (``icp="o3d"``: Open3D, ``"ours"``: :func:`flose.registration.icp_refine.icp`, ``"none"``) with ``params``.
+    (``icp="o3d"``: Open3D, ``"ours"``: :func:`flose.registration.icp.icp`, ``"none"``) with ``params``.
     Lengths in the units of the points (mm or normalised; ``diameter`` in the same unit).
     Returns a :class:`PoseResult` (target -> model); inlier fields count the final ICP matches.
     """
-    from flose.registration import icp_refine as icp_mod
-
     o3d, reg = _reg()
     t_start = time.perf_counter()
     P = _to_numpy(T)
@@ -189,7 +188,7 @@ def fpfh_ransac_icp(T, Q, diameter: float, *, Q_normals: np.ndarray | None = Non
         out = o3d_icp(P, model, R, t, params, max_distance=dmax)
         R, t = out.R, out.t
     elif icp == "ours":
-        out = icp_mod.icp(P, model, R, t, params, max_distance=dmax)
+        out = icp_ours(P, model, R, t, params, max_distance=dmax)
         R, t = out.R, out.t
         its["icp"] = out.iterations
     elif icp != "none":

@@ -1,7 +1,7 @@
 """Synthetic BOP datasets: cluttered table-top RGB-D scenes with exact ground truth.
 
 :func:`generate_dataset` writes a complete BOP dataset (``docs/bop_datasets_format.md`` of the
-BOP toolkit) that :class:`flose.data.bop.BopDataset` reads::
+BOP toolkit) that :class:`flose.io.bop.BopDataset` reads::
 
     OUT/camera.json  OUT/test_targets_bop19.json  OUT/synth_config.json
     OUT/models/obj_XXXXXX.ply + models_info.json
@@ -59,14 +59,16 @@ from pathlib import Path
 
 import numpy as np
 
-from flose.data.bop import gt_to_json, parse_models_info
-from flose.data.io import atomic_write_bytes, encode_png, read_json, write_json
-from flose.data.mesh import load_model, model_color_at
-from flose.data.types import Camera, ObjectModel, Symmetries
 from flose.errors import FloseInputError
 from flose.geometry.camera import pixel_rays, sphere_bbox
+from flose.geometry.mesh import compute_model_info, model_color_at
 from flose.geometry.render import Light, Renderer, shade_pixels
 from flose.geometry.rigid import axis_angle_to_R, look_at, random_rotation
+from flose.io.bop import gt_to_json, model_info_to_json, parse_models_info
+from flose.io.files import atomic_write_bytes, encode_png, read_json, write_json
+from flose.io.mesh import load_mesh, save_ply
+from flose.synth.objects import builtin_objects
+from flose.types import Camera, ObjectModel, Symmetries
 
 __all__ = ["SynthConfig", "generate_dataset", "LMO_K"]
 
@@ -995,8 +997,6 @@ class _Writer:
 
 # --------------------------------------------------------------------------------------------- models
 def _builtin_models(out_models: Path) -> dict[int, ObjectModel]:
-    from flose.data.objects import builtin_objects, compute_model_info, model_info_to_json, save_ply
-
     info = {}
     for model, sym in builtin_objects():
         oid = int(model.obj_id)
@@ -1004,11 +1004,10 @@ def _builtin_models(out_models: Path) -> dict[int, ObjectModel]:
         info[str(oid)] = model_info_to_json(compute_model_info(model, sym))
     write_json(out_models / "models_info.json", info)
     # render what readers will load (float32 PLY vertices)
-    return {int(k): load_model(out_models / f"obj_{int(k):06d}.ply", int(k)) for k in info}
+    return {int(k): load_mesh(out_models / f"obj_{int(k):06d}.ply", int(k)) for k in info}
 
 
 def _user_models(src: Path, out_models: Path) -> dict[int, ObjectModel]:
-    from flose.data.objects import compute_model_info, model_info_to_json
 
     src = Path(src)
     if not src.is_dir():
@@ -1029,7 +1028,7 @@ def _user_models(src: Path, out_models: Path) -> dict[int, ObjectModel]:
         raw = {int(k): v for k, v in data.items()}
     models, info_out = {}, {}
     for oid, p in plys.items():
-        model = load_model(p, oid)
+        model = load_mesh(p, oid)
         size = float(np.linalg.norm(np.ptp(model.vertices, axis=0)))
         entry = raw.get(oid)
         if entry is None:
@@ -1115,7 +1114,7 @@ def generate_dataset(
                                      "fy": cam.fy, "height": cam.height, "width": cam.width})
     cfg_json = dataclasses.asdict(cfg)
     cfg_json["K"] = K.tolist()
-    write_json(out / "synth_config.json", {"generator": "flose.data.synth", "config": cfg_json,
+    write_json(out / "synth_config.json", {"generator": "flose.synth", "config": cfg_json,
                                            "models": "builtin" if models_dir is None else str(models_dir),
                                            "scenes": int(scenes), "images_per_scene": int(images_per_scene),
                                            "splits": splits})

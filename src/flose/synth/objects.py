@@ -1,4 +1,4 @@
-"""Built-in procedural objects (millimetres), their BOP ``models_info`` entries, and a PLY writer.
+"""Built-in procedural objects (millimetres) and their symmetries.
 
 The set is small but covers the cases a 6D pose method must handle (see :data:`BUILTIN_NAMES`):
 
@@ -30,19 +30,12 @@ from __future__ import annotations
 
 import functools
 import math
-from pathlib import Path
 
 import numpy as np
 
-from flose.data.types import ModelInfo, ObjectModel, Symmetries
+from flose.types import ObjectModel, Symmetries
 
-__all__ = [
-    "BUILTIN_NAMES",
-    "builtin_objects",
-    "compute_model_info",
-    "model_info_to_json",
-    "save_ply",
-]
+__all__ = ["BUILTIN_NAMES", "builtin_objects"]
 
 #: Target edge length of the procedural meshes, mm.
 _H = 4.0
@@ -595,106 +588,3 @@ def builtin_objects() -> list[tuple[ObjectModel, Symmetries]]:
     return out
 
 
-# ---------------------------------------------------------------------------------------------
-# models_info and PLY
-# ---------------------------------------------------------------------------------------------
-
-
-def compute_model_info(model: ObjectModel, symmetries: Symmetries) -> ModelInfo:
-    """BOP ``models_info`` values of a model.
-
-    diameter: max distance between two vertices (mm), computed over the vertices of the convex
-    hull (the maximum is always attained there), as ``bop_toolkit``'s ``calc_pts_diameter``.
-    min_xyz (3,) and size_xyz (3,): axis-aligned bounding box of the vertices (mm).
-    """
-    from scipy.spatial import ConvexHull
-    from scipy.spatial.distance import pdist
-
-    pts = np.asarray(model.vertices, dtype=np.float64)
-    if len(pts) == 0:
-        raise ValueError(f"object {model.obj_id}: model has no vertices")
-    cand = pts
-    if len(pts) >= 4:
-        try:
-            cand = pts[ConvexHull(pts).vertices]
-        except Exception:  # flat or degenerate point set: use all vertices
-            cand = pts
-    diameter = float(pdist(cand).max()) if len(cand) > 1 else 0.0
-    lo, hi = pts.min(axis=0), pts.max(axis=0)
-    return ModelInfo(obj_id=int(model.obj_id), diameter=diameter, min_xyz=lo, size_xyz=hi - lo,
-                     symmetries=symmetries)
-
-
-def model_info_to_json(info: ModelInfo) -> dict:
-    """The ``models_info.json`` entry of one object (plain Python floats).
-
-    Keys: diameter, min_x, min_y, min_z, size_x, size_y, size_z; symmetries_discrete (list of
-    row-major 16-float lists, translation mm) and symmetries_continuous (list of
-    ``{"axis": [x, y, z], "offset": [x, y, z] mm}``) only when present.
-    """
-    out = {"diameter": float(info.diameter)}
-    for k, a in enumerate("xyz"):
-        out[f"min_{a}"] = float(info.min_xyz[k])
-    for k, a in enumerate("xyz"):
-        out[f"size_{a}"] = float(info.size_xyz[k])
-    sym = info.symmetries
-    if sym is not None and len(sym.discrete) > 0:
-        out["symmetries_discrete"] = [[float(v) + 0.0 for v in np.asarray(T, dtype=np.float64).reshape(16)]
-                                      for T in sym.discrete]
-    if sym is not None and len(sym.continuous) > 0:
-        out["symmetries_continuous"] = [
-            {"axis": [float(v) + 0.0 for v in np.asarray(a, dtype=np.float64).reshape(3)],
-             "offset": [float(v) + 0.0 for v in np.asarray(o, dtype=np.float64).reshape(3)]}
-            for a, o in sym.continuous]
-    return out
-
-
-def save_ply(model: ObjectModel, path: str | Path) -> None:
-    """Write ``model`` as a binary little-endian PLY (BOP style), atomically.
-
-    Vertex properties: x y z (float, mm), nx ny nz (float, if normals), red green blue (uchar, if
-    vertex colours), texture_u texture_v (float, if uv); faces: ``list uchar int vertex_indices``.
-    The file is written to a temporary file in the same folder and moved into place with
-    ``os.replace`` (parent folders are created).
-    """
-    from flose.data.io import atomic_write_bytes
-
-    V = np.asarray(model.vertices, dtype=np.float64)
-    F = np.asarray(model.faces, dtype=np.int64)
-    if V.ndim != 2 or V.shape[1] != 3 or F.ndim != 2 or F.shape[1] != 3:
-        raise ValueError("vertices must be (V, 3) and faces (F, 3)")
-    if len(F) and (F.min() < 0 or F.max() >= len(V)):
-        raise ValueError("face indices out of range")
-    fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
-    cols = [V]
-    if model.vertex_normals is not None:
-        fields += [("nx", "<f4"), ("ny", "<f4"), ("nz", "<f4")]
-        cols.append(np.asarray(model.vertex_normals, dtype=np.float64).reshape(len(V), 3))
-    ncol = None
-    if model.vertex_colors is not None:
-        fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
-        ncol = np.asarray(model.vertex_colors)[:, :3].reshape(len(V), 3)
-    uv = None
-    if model.uv is not None:
-        fields += [("texture_u", "<f4"), ("texture_v", "<f4")]
-        uv = np.asarray(model.uv, dtype=np.float64).reshape(len(V), 2)
-    vert = np.zeros(len(V), dtype=fields)
-    names = [f[0] for f in fields]
-    flat = np.concatenate(cols, axis=1)
-    for k, nm in enumerate(names[: flat.shape[1]]):
-        vert[nm] = flat[:, k]
-    if ncol is not None:
-        for k, nm in enumerate(("red", "green", "blue")):
-            vert[nm] = np.clip(ncol[:, k], 0, 255).astype(np.uint8)
-    if uv is not None:
-        vert["texture_u"], vert["texture_v"] = uv[:, 0], uv[:, 1]
-    face = np.zeros(len(F), dtype=[("n", "u1"), ("i", "<i4", (3,))])
-    face["n"] = 3
-    face["i"] = F
-    type_name = {"<f4": "float", "u1": "uchar"}
-    header = ["ply", "format binary_little_endian 1.0", "comment flose procedural model, units: mm",
-              f"element vertex {len(V)}"]
-    header += [f"property {type_name[t]} {nm}" for nm, t in fields]
-    header += [f"element face {len(F)}", "property list uchar int vertex_indices", "end_header"]
-    data = ("\n".join(header) + "\n").encode("ascii") + vert.tobytes() + face.tobytes()
-    atomic_write_bytes(path, data)

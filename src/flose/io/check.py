@@ -13,8 +13,9 @@ from pathlib import Path
 
 import numpy as np
 
-from flose.data.bop import BopDataset, read_results_csv
 from flose.errors import FloseInputError
+from flose.io.bop import BopDataset, read_results_csv
+from flose.io.files import read_mask
 
 
 @dataclass
@@ -144,8 +145,6 @@ def _check_frame(ds, split, sc, im_id, gts, info, report):
                         f"(fix: depth_scale, or cam_t_m2c must be mm)")
         pm = sd / "mask_visib" / f"{im_id:06d}_{g.gt_id:06d}.png"
         if pm.is_file() and g.px_count_visib is not None:
-            from flose.data.io import read_mask
-
             m = _guard(report, read_mask, pm, (H, W))
             if m is not None and abs(int(m.sum()) - int(g.px_count_visib)) > max(3, 0.02 * g.px_count_visib):
                 report.problems.append(f"{pm}: {int(m.sum())} px but scene_gt_info px_count_visib = {g.px_count_visib}")

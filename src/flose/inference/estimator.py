@@ -34,11 +34,26 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from flose.data.samples import QuerySet, lift_target, make_sample
-from flose.data.types import Camera, ObjectModel
 from flose.errors import FloseInputError
+from flose.checkpoint import load_checkpoint
+from flose.features.appearance import PCAProjector, make_backend, query_features, target_features
+from flose.geometry.mesh import mesh_fingerprint
+from flose.geometry.render import ModelScene
+from flose.geometry.rigid import invert
+from flose.model import collate
 from flose.registration import solve_pose_batch
+from flose.registration.icp import IcpJob, icp_batch
 from flose.registration.types import ModelIndex, PoseResult, SolverParams
+from flose.registration.verify import (
+    APPEARANCE_WEIGHT,
+    DepthObservation,
+    appearance_agreement,
+    depth_consistency,
+    principal_axes,
+    turned_poses,
+)
+from flose.samples import QuerySet, lift_target, make_sample
+from flose.types import Camera, ObjectModel
 
 STAGES = ("lift", "appearance", "encoder", "flow", "solver", "verify")
 #: Hypothesis selections of :class:`PoseEstimator` (``select=``).
@@ -51,16 +66,7 @@ REFINE_POINTS = 1024
 #: the turned poses that lead nowhere (measured by changing this cap, demo's synthetic split, K=2 N=128 H=16
 #: refine 4: 50 keeps the AR of 3000, 0.929 vs 0.931, at a fifth of the time per object)
 REFINE_ICP = {"icp_mode": "point_to_plane", "icp_iterations": 50}
-DEFAULT_CHECKPOINT = Path(__file__).parent / "assets" / "default_model"
-
-
-def mesh_fingerprint(model: ObjectModel) -> str:
-    """Identity of a mesh for "was this checkpoint trained on this object?": a hash of the vertices
-    (rounded to 0.01 mm) and faces. Robust to re-reading the same PLY; any edit of the mesh changes it."""
-    h = hashlib.sha256()
-    h.update(np.round(np.asarray(model.vertices, dtype=np.float64), 2).astype(np.float32).tobytes())
-    h.update(np.asarray(model.faces, dtype=np.int32).tobytes())
-    return h.hexdigest()[:16]
+DEFAULT_CHECKPOINT = Path(__file__).resolve().parents[1] / "assets" / "default_model"
 
 
 @dataclass
@@ -68,7 +74,7 @@ class PoseRequest:
     """One object instance to estimate (the typed input of the pipeline).
 
     depth: (H, W) float32 **mm** (0 = missing; multiply a BOP depth PNG by ``camera.depth_scale`` first, as
-        :meth:`flose.data.bop.BopDataset.frame` does). rgb: (H, W, 3) uint8 or None (needed by the
+        :meth:`flose.io.bop.BopDataset.frame` does). rgb: (H, W, 3) uint8 or None (needed by the
         appearance features unless the model was trained without them).
     camera: intrinsics K (3x3, px). model: the object's mesh (mm); diameter in mm.
     mask: (H, W) bool visible-object mask, or None with ``box`` = (x, y, w, h) px: the mask is then the box's
@@ -187,9 +193,6 @@ class PoseEstimator:
                  params: SolverParams | None = None, hypotheses: int = 1, device: str = "cpu", seed: int = 0,
                  select: str = "fitness", cache_dir: str | Path | None = None, threads: int | None = None, allow_unseen: bool = False,
                  points: int | None = None, draws: str = "shared", refine: int = 0, flips: bool = True):
-        from flose.features.appearance import PCAProjector
-        from flose.train import load_model
-
         if threads:
             torch.set_num_threads(int(threads))
         # the stages' libraries load here, not inside the first image's timed stages (Open3D alone ~1 s)
@@ -203,7 +206,7 @@ class PoseEstimator:
                 raise FloseInputError(self.run_dir, "the packaged default checkpoint is missing",
                                       "reinstall flose, or pass --checkpoint RUN_DIR of a `flose train` run")
         self.device = torch.device(device)
-        self.model, self.cfg = load_model(self.run_dir, device=self.device)
+        self.model, self.cfg = load_checkpoint(self.run_dir, device=self.device)
         self.model.eval()
         self.steps, self.solver, self.hypotheses, self.seed = int(steps), solver, max(1, int(hypotheses)), int(seed)
         self.params = params or SolverParams()
@@ -226,8 +229,6 @@ class PoseEstimator:
         self.backend = None
         self.pca = None
         if self.cfg.use_appearance:
-            from flose.features.appearance import make_backend
-
             self.backend = make_backend(self.cfg.appearance)
             self.pca = PCAProjector.load(self.run_dir / "pca.safetensors")
         elif select == "depth+appearance":
@@ -281,8 +282,6 @@ class PoseEstimator:
                                   "train one on your objects (`flose train --dataset DIR`), or pass --allow-unseen to try anyway")
         qs = QuerySet.build(model, diameter, self.cfg.query_points, seed=self.cfg.train.seed)
         if self.backend is not None:
-            from flose.features.appearance import query_features
-
             raw = query_features(self.backend, model, qs.points, n_views=self.cfg.appearance_views,
                                  cache_dir=self.cache_dir).features
             qs.features = self.pca.transform(raw).astype(np.float32)
@@ -317,8 +316,6 @@ class PoseEstimator:
             if tc is None:
                 continue
             if self.backend is not None:
-                from flose.features.appearance import target_features
-
                 if r.rgb is None:
                     raise FloseInputError(None, "this model uses appearance features but the request has no RGB image",
                                           "pass rgb, or use a checkpoint trained with --no-appearance")
@@ -335,7 +332,6 @@ class PoseEstimator:
                                    for h in range(H))
                 else:
                     samples.append(make_sample(states[i].qs, clouds[i], self.n_points, np.random.default_rng([self.seed, i])))
-            from flose.model import collate
 
             batch = collate(samples, self.cfg.feat_dim, self.device)
             with torch.no_grad():
@@ -391,10 +387,6 @@ class PoseEstimator:
         index it came from, depth check or nan)}``. Without ``refine``: :meth:`choose_hypothesis`. With it: the
         ``refine`` best (by :meth:`hypothesis_keys`), plus their turns (``flips``), refined by one batched ICP on
         the dense target cloud of every object, then :meth:`choose_hypothesis` among the refined ones."""
-        from flose.geometry.rigid import invert
-        from flose.registration.icp_refine import IcpJob, icp_batch
-        from flose.registration.verify import principal_axes, turned_poses
-
         picks, groups, jobs = {}, {}, []
         for j, i in enumerate(valid):
             cand = sols[j * H:(j + 1) * H]
@@ -441,11 +433,8 @@ class PoseEstimator:
         """Depth consistency (:func:`flose.registration.verify.depth_consistency`) of one solver result."""
         if not c.ok:
             return 0.0
-        from flose.registration.verify import DepthObservation, depth_consistency
 
         if st.scene is None:
-            from flose.geometry.render import ModelScene
-
             st.scene = ModelScene(r.model)
         obs = self._observations.get(id(tc))
         if obs is None or obs[0] is not tc:
@@ -457,7 +446,6 @@ class PoseEstimator:
         over the observed points inside the mask."""
         if not c.ok or tc.features is None or st.qs.features is None:
             return 0.0
-        from flose.registration.verify import appearance_agreement
 
         sel = np.flatnonzero(tc.inside())
         if len(sel) < 16:
@@ -480,8 +468,6 @@ class PoseEstimator:
         """Sort key per hypothesis (larger = better) under ``self.select``: ``(ok, depth check, fitness)``,
         ``(ok, depth check + APPEARANCE_WEIGHT * appearance agreement, fitness)`` or ``(ok, fitness, inlier ratio)``."""
         if self.select == "depth+appearance":
-            from flose.registration.verify import APPEARANCE_WEIGHT
-
             return [(c.ok, self._check(r, tc, st, c) + APPEARANCE_WEIGHT * self._look(r, tc, st, c), c.fitness) for c in cand]
         if self.select == "depth":
             return [(c.ok, self._check(r, tc, st, c), c.fitness) for c in cand]

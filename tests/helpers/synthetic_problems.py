@@ -19,9 +19,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from flose.data.types import ObjectModel
+from flose.geometry.mesh import compute_model_info
+from flose.types import ObjectModel, Symmetries
 from flose.geometry.pointcloud import sample_surface
-from flose.geometry.rigid import invert, random_rotation
+from flose.geometry.rigid import invert, random_rotation, rotation_angle_deg
 
 #: the paper's Fig. 5: fraction of T_hat within tau (fraction of the diameter) of T^r
 FIG5_TAU = np.array([0.0, 0.005, 0.01, 0.02, 0.03, 0.05, 0.10])
@@ -40,14 +41,6 @@ class SyntheticProblem:
     diameter: float
     R_cam: np.ndarray  # model -> camera (the project's pose convention)
     t_cam: np.ndarray
-
-
-def mesh_diameter(model: ObjectModel) -> float:
-    from scipy.spatial import ConvexHull
-    from scipy.spatial.distance import pdist
-
-    v = np.asarray(model.vertices, dtype=np.float64)
-    return float(pdist(v[ConvexHull(v).vertices]).max())
 
 
 def visible_points(points: np.ndarray, normals: np.ndarray, cam: np.ndarray, diameter: float) -> np.ndarray:
@@ -69,7 +62,7 @@ def make_problem(model: ObjectModel, rng: np.random.Generator, n: int = 1024, ou
                  n_model: int = 8192, n_dense: int = 20000, distance_mm: tuple = (600.0, 900.0),
                  partial: bool = True) -> SyntheticProblem:
     """A random pose of ``model`` seen from the camera origin; ``n`` correspondences (see module doc)."""
-    diameter = mesh_diameter(model)
+    diameter = compute_model_info(model, Symmetries()).diameter
     dense, dense_n, _ = sample_surface(model, n_dense, rng)
     Q, Qn, _ = sample_surface(model, n_model, rng)
     R_cam = random_rotation(rng)
@@ -115,7 +108,6 @@ def make_problem(model: ObjectModel, rng: np.random.Generator, n: int = 1024, ou
 def pose_errors(R: np.ndarray, t: np.ndarray, prob: SyntheticProblem) -> tuple[float, float]:
     """(rotation error deg, translation error mm) of a target -> model estimate, measured on the model ->
     camera pose (the translation error is that of the object's origin in the camera frame)."""
-    from flose.geometry.rigid import rotation_angle_deg
 
     Rc, tc = invert(R, t)
     return rotation_angle_deg(Rc, prob.R_cam), float(np.linalg.norm(tc - prob.t_cam))

@@ -1,4 +1,4 @@
-"""Runners around :class:`flose.pipeline.PoseEstimator`: a BOP split -> results CSV, and a user's example folder.
+"""Runners around :class:`flose.inference.estimator.PoseEstimator`: a BOP split -> results CSV, and a user's example folder.
 
 BOP split (``flose predict --dataset DIR --split test --out FILE.csv``)
     Targets from ``test_targets_bop19.json`` (or every GT instance when the file is absent). Masks from the
@@ -25,11 +25,16 @@ from pathlib import Path
 
 import numpy as np
 
-from flose.data.bop import BopDataset, parse_camera, read_detections, write_results_csv
-from flose.data.io import atomic_write_bytes, read_depth, read_json, read_mask, read_rgb, write_json, write_png
-from flose.data.types import Estimate
 from flose.errors import FloseInputError
-from flose.pipeline import PoseEstimate, PoseEstimator, PoseRequest, StageTimes
+from flose.geometry.camera import depth_to_points
+from flose.geometry.mesh import compute_model_info
+from flose.geometry.render import Renderer
+from flose.inference.estimator import PoseEstimate, PoseEstimator, PoseRequest, StageTimes
+from flose.io.bop import BopDataset, parse_camera, read_detections, write_results_csv
+from flose.io.files import atomic_write_bytes, read_depth, read_json, read_mask, read_rgb, write_json, write_png
+from flose.io.mesh import load_mesh, write_points_ply
+from flose.types import Estimate, Symmetries
+from flose.viz import grey_background, overlay_poses
 
 
 # ------------------------------------------------------------------------------------------ BOP split
@@ -137,9 +142,6 @@ def predict_dataset(est: PoseEstimator, dataset: str | Path, split: str, out_csv
             fh.write(json.dumps({"scene_id": sc, "im_id": im, "time": dt, "rows": rows}) + "\n")
             fh.flush()
             if overlays_dir is not None:
-                from flose.geometry.render import Renderer
-                from flose.viz import overlay_poses
-
                 if renderer is None:
                     renderer = Renderer({o: ds.model(o) for o in ds.models_info})
                 poses = [(r.key[2], e.R, e.t, None) for r, e in zip(reqs, ests) if e.ok]
@@ -169,25 +171,8 @@ def predict_dataset(est: PoseEstimator, dataset: str | Path, split: str, out_csv
 
 
 # ------------------------------------------------------------------------------------------ example folder
-def write_points_ply(path: str | Path, xyz: np.ndarray, rgb: np.ndarray) -> None:
-    """Binary little-endian PLY of coloured points (mm), written atomically."""
-    xyz = np.asarray(xyz, dtype="<f4").reshape(-1, 3)
-    rgb = np.asarray(rgb, dtype=np.uint8).reshape(-1, 3)
-    rec = np.empty(len(xyz), dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("r", "u1"), ("g", "u1"), ("b", "u1")])
-    rec["x"], rec["y"], rec["z"] = xyz.T
-    rec["r"], rec["g"], rec["b"] = rgb.T
-    head = ("ply\nformat binary_little_endian 1.0\n"
-            f"element vertex {len(rec)}\nproperty float x\nproperty float y\nproperty float z\n"
-            "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n").encode()
-    atomic_write_bytes(path, head + rec.tobytes())
-
-
 def load_example(in_dir: str | Path) -> PoseRequest:
     """Read a user's example folder (see the module docstring) into a :class:`PoseRequest`."""
-    from flose.data.mesh import load_model
-    from flose.data.objects import compute_model_info
-    from flose.data.types import Symmetries
-
     d = Path(in_dir)
     if not d.is_dir():
         raise FloseInputError(d, "input folder not found", "pass a folder with rgb.png, depth.png, camera.json, model.ply, mask.png")
@@ -209,7 +194,7 @@ def load_example(in_dir: str | Path) -> PoseRequest:
     if model_p is None:
         raise FloseInputError(d / "model.ply", "object mesh missing", "copy the object's mesh (mm) as model.ply")
     obj = read_json(d / "object.json", "object.json") if (d / "object.json").is_file() else {}
-    model = load_model(model_p, int(obj.get("obj_id", 1)))
+    model = load_mesh(model_p, int(obj.get("obj_id", 1)))
     diameter = float(obj.get("diameter") or compute_model_info(model, Symmetries()).diameter)
     if diameter < 5.0:
         raise FloseInputError(model_p, f"mesh is {diameter:.3g} units across: it looks like metres", "scale the mesh to millimetres")
@@ -229,10 +214,6 @@ def load_example(in_dir: str | Path) -> PoseRequest:
 
 def predict_example(est: PoseEstimator, in_dir: str | Path, out_dir: str | Path) -> PoseEstimate:
     """Estimate the pose in an example folder; write pose.json, overlay.png and scene.ply to ``out_dir``."""
-    from flose.geometry.camera import depth_to_points
-    from flose.geometry.render import Renderer
-    from flose.viz import overlay_poses
-
     req = load_example(in_dir)
     e = est.estimate([req])[0]
     out = Path(out_dir)
@@ -242,8 +223,6 @@ def predict_example(est: PoseEstimator, in_dir: str | Path, out_dir: str | Path)
     if e.ok:
         img = overlay_poses(req.rgb, req.depth, req.camera.K, [(oid, e.R, e.t, None)], Renderer({oid: req.model}))
     else:
-        from flose.viz import grey_background
-
         img = grey_background(req.rgb, req.depth, req.depth.shape)
     write_png(out / "overlay.png", img)
     pts, pix = depth_to_points(req.depth, req.camera.K, req.depth > 0)

@@ -26,10 +26,11 @@ from pathlib import Path
 
 import numpy as np
 
-from flose.data.io import atomic_write_bytes, read_depth, read_json, read_mask, read_rgb
-from flose.data.mesh import load_model
-from flose.data.types import Camera, Estimate, Frame, GTInstance, ModelInfo, ObjectModel, Symmetries, Target
 from flose.errors import FloseInputError
+from flose.geometry.symmetry import parse_symmetries
+from flose.io.files import atomic_write_bytes, read_depth, read_json, read_mask, read_rgb
+from flose.io.mesh import load_mesh
+from flose.types import Camera, Estimate, Frame, GTInstance, ModelInfo, ObjectModel, Target
 
 RESULTS_HEADER = "scene_id,im_id,obj_id,score,R,t,time"
 
@@ -73,8 +74,6 @@ def parse_camera(entry: dict, path, where: str = "", width: int | None = None, h
 
 
 def parse_models_info(data: dict, path) -> dict[int, ModelInfo]:
-    from flose.geometry.symmetry import parse_symmetries
-
     if not isinstance(data, dict):
         raise FloseInputError(path, "models_info.json is not an object {obj_id: {...}}", "see BOP models_info.json")
     out = {}
@@ -144,7 +143,7 @@ class BopDataset:
             if oid not in self.models_info:
                 raise FloseInputError(self.models_dir / "models_info.json", f"obj_id {oid} not listed",
                                       f"known objects: {self.obj_ids()}")
-            self._models[oid] = load_model(self.model_path(oid), oid)
+            self._models[oid] = load_mesh(self.model_path(oid), oid)
         return self._models[oid]
 
     # ---- splits and scenes
@@ -406,3 +405,27 @@ def gt_to_json(obj_id: int, R: np.ndarray, t: np.ndarray) -> dict:
 
 def camera_to_json(cam: Camera) -> dict:
     return {"cam_K": [float(v) for v in cam.K.reshape(9)], "depth_scale": float(cam.depth_scale)}
+
+
+def model_info_to_json(info: ModelInfo) -> dict:
+    """The ``models_info.json`` entry of one object (plain Python floats).
+
+    Keys: diameter, min_x, min_y, min_z, size_x, size_y, size_z; symmetries_discrete (list of
+    row-major 16-float lists, translation mm) and symmetries_continuous (list of
+    ``{"axis": [x, y, z], "offset": [x, y, z] mm}``) only when present.
+    """
+    out = {"diameter": float(info.diameter)}
+    for k, a in enumerate("xyz"):
+        out[f"min_{a}"] = float(info.min_xyz[k])
+    for k, a in enumerate("xyz"):
+        out[f"size_{a}"] = float(info.size_xyz[k])
+    sym = info.symmetries
+    if sym is not None and len(sym.discrete) > 0:
+        out["symmetries_discrete"] = [[float(v) + 0.0 for v in np.asarray(T, dtype=np.float64).reshape(16)]
+                                      for T in sym.discrete]
+    if sym is not None and len(sym.continuous) > 0:
+        out["symmetries_continuous"] = [
+            {"axis": [float(v) + 0.0 for v in np.asarray(a, dtype=np.float64).reshape(3)],
+             "offset": [float(v) + 0.0 for v in np.asarray(o, dtype=np.float64).reshape(3)]}
+            for a, o in sym.continuous]
+    return out

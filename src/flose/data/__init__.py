@@ -1,1 +1,0 @@
-"""Data: BOP datasets (read/write), object models, synthetic datasets, point samples."""
