@@ -16,6 +16,7 @@ Layout of ``RUN_DIR`` (every weight file is safetensors: tensors and string meta
 
 from __future__ import annotations
 
+import hashlib
 import json
 import shutil
 from pathlib import Path
@@ -31,6 +32,18 @@ from flose.model import FloseModel
 
 #: The training phases, in order; each writes ``RUN_DIR/<phase>.safetensors``.
 PHASES = ("encoder", "flow")
+#: The files whose content defines a trained model (what inference reads).
+MODEL_FILES = ("config.json", "objects.json", "encoder.safetensors", "flow.safetensors", "pca.safetensors")
+
+
+def checkpoint_digest(run_dir: str | Path) -> str:
+    """A short sha256 over the model files of a run directory: equal digests, equal model."""
+    h = hashlib.sha256()
+    for name in MODEL_FILES:
+        p = Path(run_dir) / name
+        h.update(name.encode())
+        h.update(p.read_bytes() if p.is_file() else b"-")
+    return h.hexdigest()[:16]
 
 
 def save_safetensors(path: Path, tensors: dict[str, torch.Tensor], metadata: dict | None = None) -> None:

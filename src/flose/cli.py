@@ -1,10 +1,14 @@
 """The ``flose`` command: thin wrappers that parse arguments, call the library, print and write.
 
-User mistakes (FloseInputError) print one line and exit with status 2; no traceback.
+Exit codes: 0 done; 1 a check found problems; 2 a user mistake (one line: file, problem, fix; no traceback);
+3 ``--input``: the pose is low-confidence; 4 ``--input``: no pose; 5 a dataset run finished with skipped or failed
+items (listed in ``FILE.csv.skipped.jsonl``); 130 interrupted (rerun the same command to resume).
 """
 
 from __future__ import annotations
 
+import dataclasses
+import os
 import sys
 import time
 from pathlib import Path
@@ -19,23 +23,49 @@ from flose.demo import run_demo
 from flose.errors import FloseInputError
 from flose.eval.evaluate import evaluate_results, print_scores
 from flose.geometry.render import Renderer
+from flose.inference.config import PRESETS as INFERENCE_PRESETS
+from flose.inference.config import InferenceConfig
 from flose.inference.estimator import PoseEstimator
-from flose.inference.runners import predict_dataset, predict_example
+from flose.inference.runners import load_example, predict_dataset, predict_example
 from flose.io.bop import BopDataset, read_results_csv
 from flose.io.check import check_dataset
-from flose.io.files import write_json, write_png
+from flose.io.files import check_writable, write_json, write_png
 from flose.synth import SynthConfig, generate_dataset
 from flose.training import train as run_train
-from flose.viz import overlay_poses, side_by_side
+from flose.viz import caption, overlay_poses, side_by_side
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
+                  context_settings={"help_option_names": ["-h", "--help"]},
                   help="Flose: 6D object pose estimation by conditional flow matching, with BOP tools.")
+_QUIET = {"on": False}
+EXIT_LOW_CONFIDENCE, EXIT_FAILED, EXIT_SKIPS = 3, 4, 5
 
 
 def _console():
-    from rich.console import Console
+    from rich.console import Console  # only for printing
 
-    return Console()
+    # under torchrun only rank 0 prints; piped output is not wrapped
+    quiet = _QUIET["on"] or int(os.environ.get("RANK", "0")) != 0
+    return Console(quiet=quiet, soft_wrap=not sys.stdout.isatty())
+
+
+def _version(value: bool):
+    if value:
+        from importlib.metadata import version
+
+        print(f"flose {version('flose')}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(version: bool = typer.Option(False, "--version", callback=_version, is_eager=True, help="print the version and exit"),
+          quiet: bool = typer.Option(False, "--quiet", "-q", help="print only errors")):
+    _QUIET["on"] = quiet
+
+
+def inference_config(preset: str, **overrides) -> InferenceConfig:
+    """The preset with the flags the user gave (None = not given) replaced; validated."""
+    return InferenceConfig.preset(preset, **{k: v for k, v in overrides.items() if v is not None})
 
 
 @app.command()
@@ -116,21 +146,60 @@ def show(
     """Write a PNG of one image with GT (or estimated) poses overlaid."""
     ds = BopDataset(dataset)
     fr = ds.frame(split, scene, image)
-    gt_poses = [(g.obj_id, g.R, g.t, None) for g in fr.gts]
+    check_writable(out, "overlay PNG")
+    gt_poses = [(g.obj_id, g.R, g.t, None, f"GT obj {g.obj_id}") for g in fr.gts]
     est_poses = []
     if results is not None:
-        est_poses = [(e.obj_id, e.R, e.t, None) for e in read_results_csv(results) if e.scene_id == scene and e.im_id == image]
+        est_poses = [(e.obj_id, e.R, e.t, None, f"obj {e.obj_id} {e.score:.2f}") for e in read_results_csv(results)
+                     if e.scene_id == scene and e.im_id == image]
     oids = {p[0] for p in gt_poses + est_poses}
     rend = Renderer([ds.model(o) for o in sorted(oids)])
     K = fr.camera.K
     if results is None:
         img = overlay_poses(fr.rgb, fr.depth, K, gt_poses, rend)
     elif both:
-        img = side_by_side(overlay_poses(fr.rgb, fr.depth, K, gt_poses, rend), overlay_poses(fr.rgb, fr.depth, K, est_poses, rend))
+        img = side_by_side(caption(overlay_poses(fr.rgb, fr.depth, K, gt_poses, rend), "ground truth"),
+                           caption(overlay_poses(fr.rgb, fr.depth, K, est_poses, rend), f"estimates ({results.name})"))
     else:
         img = overlay_poses(fr.rgb, fr.depth, K, est_poses, rend)
     write_png(out, img)
     _console().print(f"overlay written to {out} ({len(gt_poses)} GT, {len(est_poses)} estimates)")
+
+
+def _check_train_args(dataset, out, split, preset, phase, max_minutes, resume, init, steps_encoder, steps_flow,
+                      batch_size, micro_batch, threads, stop_at_step, overwrite, amp) -> None:
+    """Every flag and file of `flose train`, before any data preparation."""
+    presets = FloseConfig.preset_names()
+    if preset not in presets:
+        raise FloseInputError(None, f"unknown preset {preset!r}", f"use one of {', '.join(presets)}", field="--preset")
+    if phase not in (None, "encoder", "flow"):
+        raise FloseInputError(None, f"unknown phase {phase!r}", "use --phase encoder or --phase flow", field="--phase")
+    for name, v, lo in (("--steps-encoder", steps_encoder, 0), ("--steps-flow", steps_flow, 0), ("--batch-size", batch_size, 1),
+                        ("--micro-batch", micro_batch, 1), ("--threads", threads, 1), ("--stop-at-step", stop_at_step, 1)):
+        if v is not None and v < lo:
+            raise FloseInputError(None, f"{name} {v} is below {lo}", f"pass {name} {lo} or more", field=name)
+    if max_minutes is not None and not max_minutes > 0:
+        raise FloseInputError(None, f"--max-minutes {max_minutes} is not positive", "pass a positive budget in minutes")
+    if amp not in (None, "bf16", "fp32", "auto"):
+        raise FloseInputError(None, f"unknown --amp {amp!r}", "use bf16, fp32 or auto")
+    if init is not None and not init.exists():
+        raise FloseInputError(init, "--init path not found", "pass a run directory or a .safetensors file")
+    BopDataset(dataset).scene_ids(split)  # the dataset and split exist (one-line error otherwise)
+    run_exists = (out / "config.json").is_file()
+    if resume and not (out / "train_state").is_dir():
+        raise FloseInputError(out, "--resume: no training state in this run directory", "drop --resume to start a new run")
+    if phase == "flow" and not resume and not (out / "encoder.safetensors").is_file():
+        raise FloseInputError(out / "encoder.safetensors", "--phase flow needs a trained encoder in the run directory",
+                              "train it first: flose train --phase encoder --out RUN (or both phases without --phase)")
+    if run_exists and not (resume or overwrite or phase == "flow"):
+        raise FloseInputError(out, "a run already exists here", "pass --resume to continue it, --overwrite to replace it, "
+                              "or another --out")
+    if overwrite and run_exists:
+        import shutil  # only to clear the old run
+
+        for name in ("train_state", "encoder.safetensors", "flow.safetensors", "train_report.json"):
+            q = out / name
+            shutil.rmtree(q) if q.is_dir() else q.unlink(missing_ok=True)
 
 
 @app.command()
@@ -158,18 +227,24 @@ def train(
     threads: Optional[int] = typer.Option(None, "--threads", help="torch CPU threads (1 is fastest on a busy machine)"),
     stop_at_step: Optional[int] = typer.Option(None, "--stop-at-step", help="stop the phase after this optimiser step "
                                                "(the schedule still spans --steps-*): reproduces a budget-stopped run"),
+    overwrite: bool = typer.Option(False, "--overwrite", help="train into an existing run directory from scratch"),
+    device: Optional[str] = typer.Option(None, "--device", help="cpu | cuda | cuda:N (default: cuda:LOCAL_RANK when available, else cpu)"),
+    amp: Optional[str] = typer.Option(None, "--amp", help="bf16 | fp32 | auto (bf16 on CUDA)"),
+    grad_checkpoint: Optional[bool] = typer.Option(None, "--grad-checkpoint/--no-grad-checkpoint", help="recompute the flow model's activations in the backward pass (less memory)"),
 ):
     """Train the overlap encoder (phase 1) and the flow model (phase 2); one loop for CPU, GPU and torchrun DDP."""
     from dataclasses import replace
 
+    _check_train_args(dataset, out, split, preset, phase, max_minutes, resume, init, steps_encoder, steps_flow,
+                      batch_size, micro_batch, threads, stop_at_step, overwrite, amp)
     if threads:
-        import torch
+        import torch  # only to set the thread count
 
         torch.set_num_threads(threads)
     cfg = FloseConfig.preset_config(preset)
     tr = cfg.train
     for name, val in (("steps_encoder", steps_encoder), ("steps_flow", steps_flow), ("batch_size", batch_size),
-                      ("micro_batch", micro_batch), ("seed", seed)):
+                      ("micro_batch", micro_batch), ("seed", seed), ("amp", amp)):
         if val is not None:
             tr = replace(tr, **{name: val})
     kw = {"train": tr}
@@ -187,11 +262,14 @@ def train(
         if match_weight < 0:
             raise FloseInputError(None, f"--match-weight {match_weight} is negative", "use 0 (off) or a positive weight")
         kw["encoder"] = replace(cfg.encoder, match_weight=match_weight)
+    if grad_checkpoint is not None:
+        kw["flow"] = replace(cfg.flow, grad_checkpoint=grad_checkpoint)
     cfg = replace(cfg, **kw)
     # on --resume the run's saved config wins, except explicit schedule lengths (continue a finished run longer)
     resume_steps = {k: v for k, v in (("steps_encoder", steps_encoder), ("steps_flow", steps_flow)) if v is not None}
     rep = run_train(cfg, dataset, split, out, phase=phase, max_minutes=max_minutes, resume=resume, init=init,
-                    stop_at_step=stop_at_step, resume_steps=resume_steps if resume else None)
+                    stop_at_step=stop_at_step, resume_steps=resume_steps if resume else None, device=device,
+                    progress=not _QUIET["on"])
     c = _console()
     for ph in ("encoder", "flow"):
         r = rep.get(ph)
@@ -207,45 +285,64 @@ def train(
 def predict(
     dataset: Optional[Path] = typer.Option(None, "--dataset", help="BOP dataset folder (with --out FILE.csv)"),
     split: str = typer.Option("test", "--split"),
-    input_dir: Optional[Path] = typer.Option(None, "--input", help="example folder: rgb.png depth.png camera.json model.ply mask.png"),
+    input_dir: Optional[Path] = typer.Option(None, "--input", help="example folder: rgb.png depth.png camera.json model.ply mask.png (or a bundled name: lmo_can)"),
     out: Path = typer.Option(..., "--out", help="results CSV (with --dataset) or output folder (with --input)"),
     checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="run directory of `flose train` (default: the packaged model)"),
+    preset: str = typer.Option("accurate", "--preset", help=f"inference preset: {' | '.join(INFERENCE_PRESETS)} (flags below override single fields)"),
+    steps: Optional[int] = typer.Option(None, "--steps", help="Euler steps K"),
+    hypotheses: Optional[int] = typer.Option(None, "--hypotheses", help="flow samples per object (1 = the paper)"),
+    points: Optional[int] = typer.Option(None, "--points", help="target/query points per flow sample (fewer = faster)"),
+    select: Optional[str] = typer.Option(None, "--select", help="fitness (the paper) | depth | depth+appearance: how one hypothesis is kept"),
+    refine: Optional[int] = typer.Option(None, "--refine", help="refine the best R hypotheses (and their turns) on the dense cloud (0 = off, the paper)"),
+    flips: Optional[bool] = typer.Option(None, "--flips/--no-flips", help="with --refine: also try each refined pose turned 180 deg"),
+    solver: Optional[str] = typer.Option(None, "--solver", help="svd | svd+icp | ransac | ransac+icp | fpfh+icp | ..."),
+    seed: Optional[int] = typer.Option(None, "--seed"),
+    threads: Optional[int] = typer.Option(None, "--threads", help="torch CPU threads"),
+    device: Optional[str] = typer.Option(None, "--device", help="cpu | cuda | cuda:N"),
     masks: str = typer.Option("gt", "--masks", help="gt (mask_visib) | detections"),
     detections: Optional[Path] = typer.Option(None, "--detections", help="BOP detections JSON (COCO RLE masks)"),
     targets: str = typer.Option("test_targets_bop19.json", "--targets"),
-    steps: int = typer.Option(10, "--steps", help="Euler steps K"),
-    solver: str = typer.Option("ransac+icp", "--solver", help="svd | svd+icp | ransac | ransac+icp | fpfh+icp | ..."),
-    hypotheses: int = typer.Option(1, "--hypotheses", help="flow samples per object (1 = the paper); --select picks one"),
-    select: str = typer.Option("fitness", "--select", help="fitness (ICP fitness, the paper's criterion) | depth (rendered model vs observed depth) | depth+appearance (and the texture under the pose)"),
-    points: Optional[int] = typer.Option(None, "--points", help="target/query points per flow sample (default: the checkpoint's N; fewer = faster)"),
-    refine: int = typer.Option(0, "--refine", help="refine the best R hypotheses (and their turns) on the dense cloud, choose again (0 = off, the paper)"),
-    flips: bool = typer.Option(True, "--flips/--no-flips", help="with --refine: also try each refined hypothesis turned 180 deg about the model's axes"),
-    resume: bool = typer.Option(True, "--resume/--no-resume", help="skip images already in FILE.csv.partial.jsonl"),
+    resume: bool = typer.Option(True, "--resume/--no-resume", help="continue an interrupted run with the same settings"),
     max_images: Optional[int] = typer.Option(None, "--max-images"),
-    overlays: Optional[Path] = typer.Option(None, "--overlays", help="folder for one overlay PNG per image"),
+    overlays: Optional[Path] = typer.Option(None, "--overlays", help="folder for one labelled overlay PNG per image"),
     allow_unseen: bool = typer.Option(False, "--allow-unseen", help="run on meshes the checkpoint was not trained on"),
-    threads: Optional[int] = typer.Option(None, "--threads"),
-    device: str = typer.Option("cpu", "--device"),
+    strict: bool = typer.Option(False, "--strict", help="stop at the first bad image or instance instead of skipping it"),
 ):
-    """Estimate poses: a BOP split -> results CSV (`flose evaluate` scores it), or one example folder -> pose JSON."""
+    """Estimate poses: a BOP split -> results CSV (`flose evaluate` scores it), or one example folder -> pose.json."""
     if (dataset is None) == (input_dir is None):
         raise FloseInputError(None, "pass exactly one of --dataset and --input", "--dataset DIR --out FILE.csv, or --input DIR --out OUT_DIR")
-    est = PoseEstimator(checkpoint, steps=steps, solver=solver, hypotheses=hypotheses, select=select, device=device, threads=threads,
-                        allow_unseen=allow_unseen, points=points, refine=refine, flips=flips)
+    cfg = inference_config(preset, steps=steps, hypotheses=hypotheses, points=points, select=select, refine=refine,
+                           flips=flips, solver=solver, seed=seed, threads=threads, device=device)
     c = _console()
+    # the inputs are checked before the model loads
+    req = load_example(input_dir) if input_dir is not None else None
+    if dataset is not None:
+        BopDataset(dataset).scene_ids(split)
+        if detections is not None and not detections.is_file():
+            raise FloseInputError(detections, "detections file not found", "pass the BOP detections JSON")
+    est = PoseEstimator(checkpoint, cfg, allow_unseen=allow_unseen)
+    name = cfg.matching_preset()
+    c.print(f"checkpoint {est.run_dir}; inference {name + ' preset' if name else 'settings'}: {cfg.summary()}")
     if input_dir is not None:
-        e = predict_example(est, input_dir, out)
-        c.print(f"pose ({'ok' if e.ok else 'FAILED: ' + e.message}): score {e.score:.3f}, t = {np.round(e.t, 1).tolist()} mm")
+        e = predict_example(est, input_dir, out, request=req)
+        label = {"ok": "ok", "low_confidence": f"LOW CONFIDENCE: depth check {e.check:.2f} < {cfg.low_confidence}",
+                 "failed": f"FAILED: {e.message}"}[e.status]
+        c.print(f"pose ({label}): score {e.score:.3f}, t = {np.round(e.t, 1).tolist()} mm")
         c.print("seconds: " + ", ".join(f"{k} {v:.3f}" for k, v in e.times.items()))
         c.print(f"wrote {out}/pose.json, overlay.png, scene.ply")
-        return
+        return {"ok": 0, "low_confidence": EXIT_LOW_CONFIDENCE, "failed": EXIT_FAILED}[e.status]
     summary = predict_dataset(est, dataset, split, out, masks=masks, detections=detections, targets_filename=targets,
-                              resume=resume, max_images=max_images, overlays_dir=overlays)
-    write_json(Path(str(out) + ".summary.json"), summary)
+                              resume=resume, max_images=max_images, overlays_dir=overlays, strict=strict,
+                              progress=not _QUIET["on"])
     m = summary["mean_seconds_per_object"]
-    c.print(f"{summary['estimates']} estimates on {summary['images']} images ({summary['resumed_images']} resumed, "
-            f"{summary['failed']} failed) -> {out}")
+    c.print(f"{summary['estimates']} estimates on {summary['images']} images ({summary['resumed_images']} resumed; "
+            f"{summary['low_confidence']} low-confidence, {summary['failed']} failed, {summary['skipped']} skipped) -> {out}")
     c.print("mean seconds per object: " + ", ".join(f"{k} {v:.3f}" for k, v in m.items()))
+    if summary["skipped"]:
+        c.print(f"[yellow]finished with {summary['skipped']} skipped or failed items[/] (first: "
+                f"{'; '.join(summary['skip_reasons'][:3])}); all in {out}.skipped.jsonl")
+        return EXIT_SKIPS
+    return 0
 
 
 @app.command()
@@ -262,30 +359,30 @@ def export(
 @app.command()
 def demo(
     out: Path = typer.Option(Path("flose_demo"), "--out", help="working folder"),
-    seed: int = typer.Option(0, "--seed"),
+    seed: int = typer.Option(0, "--seed", help="seed of the synthetic test split"),
     scenes: int = typer.Option(3, "--scenes"),
     images_per_scene: int = typer.Option(5, "--images-per-scene"),
     checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="default: the packaged model"),
-    steps: int = typer.Option(2, "--steps", help="Euler steps K"),
-    hypotheses: int = typer.Option(16, "--hypotheses", help="flow samples per object (1 = the paper)"),
-    select: str = typer.Option("depth+appearance", "--select", help="fitness | depth | depth+appearance: how one of the hypotheses is kept"),
-    points: Optional[int] = typer.Option(128, "--points", help="target/query points per flow sample (the packaged checkpoint's N is 256)"),
-    refine: int = typer.Option(4, "--refine", help="refine the best R hypotheses (and their turns) on the dense cloud, choose again (0 = off)"),
-    paper: bool = typer.Option(False, "--paper", help="the paper's inference instead: K = 10, one sample, ICP fitness, no refinement, the checkpoint's N"),
-    flips: bool = typer.Option(True, "--flips/--no-flips", help="with --refine: also try the refined hypotheses turned 180 deg"),
-    real: Path = typer.Option(Path("../shared/data/real"), "--real", help="folder with the real lmo/ and tyol/ test sets"),
+    preset: str = typer.Option("accurate", "--preset", help=f"inference preset: {' | '.join(INFERENCE_PRESETS)}"),
+    paper: bool = typer.Option(False, "--paper", help="the same as --preset paper"),
+    steps: Optional[int] = typer.Option(None, "--steps"),
+    hypotheses: Optional[int] = typer.Option(None, "--hypotheses"),
+    points: Optional[int] = typer.Option(None, "--points"),
+    select: Optional[str] = typer.Option(None, "--select"),
+    refine: Optional[int] = typer.Option(None, "--refine"),
+    flips: Optional[bool] = typer.Option(None, "--flips/--no-flips"),
     threads: Optional[int] = typer.Option(None, "--threads"),
+    device: Optional[str] = typer.Option(None, "--device"),
+    real: Optional[Path] = typer.Option(None, "--real", help="also run on the BOP-format sets under this folder (lmo/, tyol/)"),
 ):
-    """The embedded default: poses on a synthetic test split and the real LM-O / TYO-L images, AR and stage times.
-
-    Defaults: the most accurate setting measured for the packaged checkpoint (README, "Dense refinement and turned
-    hypotheses"); --paper runs the paper's inference settings."""
-    if paper:
-        steps, hypotheses, select, points, refine = 10, 1, "fitness", None, 0
-
-    run_demo(out, seed=seed, scenes=scenes, images_per_scene=images_per_scene, console=_console(),
-             checkpoint=checkpoint, steps=steps, real_root=real, threads=threads, hypotheses=hypotheses, select=select,
-             points=points, refine=refine, flips=flips)
+    """The embedded default: poses on a synthetic test split and on a real LM-O image (bundled), AR and stage times."""
+    cfg = inference_config("paper" if paper else preset, steps=steps, hypotheses=hypotheses, points=points,
+                           select=select, refine=refine, flips=flips, threads=threads, device=device)
+    for name, v in (("--scenes", scenes), ("--images-per-scene", images_per_scene)):
+        if v < 1:
+            raise FloseInputError(None, f"{name} {v} is not positive", f"pass {name} 1 or more")
+    run_demo(out, cfg, seed=seed, scenes=scenes, images_per_scene=images_per_scene, console=_console(),
+             checkpoint=checkpoint, real_root=real)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -299,15 +396,19 @@ def main(argv: list[str] | None = None) -> int:
     except typer.Exit as exc:
         return exc.exit_code
     except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
+        print("interrupted: rerun the same command to resume", file=sys.stderr)
         return 130
-    except Exception as exc:  # click usage errors
+    except Exception as exc:  # click usage errors, and user-input errors from libraries
         usage, abort = _click_exception_types()
         if isinstance(exc, usage):
             exc.show()
             return exc.exit_code
         if isinstance(exc, abort):
-            return 1
+            print("interrupted: rerun the same command to resume", file=sys.stderr)
+            return 130
+        if isinstance(exc, OSError) and exc.filename:
+            print(f"error: {exc.filename}: {exc.strerror or exc} (fix: check the path and its permissions)", file=sys.stderr)
+            return 2
         raise
     return 0
 

@@ -67,6 +67,10 @@ class FloseConfig:
     train: TrainConfig = field(default_factory=TrainConfig)
 
     @staticmethod
+    def preset_names() -> tuple[str, ...]:
+        return ("cpu", "paper", "tiny")
+
+    @staticmethod
     def preset_config(name: str, **overrides) -> "FloseConfig":
         if name == "cpu":
             cfg = FloseConfig()

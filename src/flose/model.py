@@ -108,5 +108,8 @@ class FloseModel(nn.Module):
         """K-step Euler from noise (t=1) to data (t=0): T_hat (B, N, 3) in the normalised query frame."""
         cond = cond if cond is not None else self.condition(batch)
         q = batch["q"]
-        x1 = torch.randn(q.shape[0], 2 * q.shape[1], 3, generator=generator, device=q.device)
+        # the noise is drawn where the generator lives (CPU by default) and moved to the model's device, so the same
+        # seed gives the same noise on every device
+        gdev = generator.device if generator is not None else q.device
+        x1 = torch.randn(q.shape[0], 2 * q.shape[1], 3, generator=generator, device=gdev).to(q.device)
         return euler_sample(self.flow.velocity_fn(cond), x1, q, steps)

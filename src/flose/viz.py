@@ -28,27 +28,55 @@ def overlay_poses(rgb, depth, K, poses, renderer: Renderer, alpha: float = 0.75,
                   labels: bool = True):
     """Draw posed models over the grey image.
 
-    poses: list of ``(obj_id, R (3,3), t (3,) mm, colour (3,) uint8 or None)``. Models are rendered with
-    their own colours (vertex colours/texture) and shading, blended with ``alpha``, and outlined in
-    the given (or a palette) colour. Returns (H,W,3) uint8.
+    poses: list of ``(obj_id, R (3,3), t (3,) mm, colour (3,) uint8 or None[, label str])``. Models are rendered
+    with their own colours (vertex colours/texture) and shading, blended with ``alpha``, and outlined in the given
+    (or a palette) colour; with ``labels``, each pose's label (default: ``obj <id>``) is written at the top-left
+    of its silhouette in the outline colour. Returns (H,W,3) uint8.
     """
     H, W = (rgb.shape[:2] if rgb is not None else depth.shape)
     img = grey_background(rgb, depth, (H, W)).astype(np.float32)
-    objs = [(oid, R, t) for oid, R, t, _ in poses]
+    objs = [(p[0], p[1], p[2]) for p in poses]
     if not objs:
         return img.astype(np.uint8)
     out = renderer.render(K, W, H, objs, shade=True, lights=[Light(direction=np.array([0.0, 0.3, 1.0]), intensity=0.7, ambient=0.45)])
     hit = out.inst >= 0
     img[hit] = (1 - alpha) * img[hit] + alpha * out.rgb[hit].astype(np.float32)
-    if contour:
-        for k, (_, _, _, col) in enumerate(poses):
-            m = out.inst == k
-            if not m.any():
-                continue
-            edge = m & ~(_erode(m))
-            c = PALETTE[k % len(PALETTE)] if col is None else np.asarray(col, dtype=np.uint8)
-            img[_dilate(edge)] = c
-    return np.clip(img, 0, 255).astype(np.uint8)
+    texts = []
+    for k, p in enumerate(poses):
+        m = out.inst == k
+        if not m.any():
+            continue
+        col = p[3]
+        c = PALETTE[k % len(PALETTE)] if col is None else np.asarray(col, dtype=np.uint8)
+        if contour:
+            img[_dilate(m & ~(_erode(m)))] = c
+        if labels:
+            ys, xs = np.nonzero(m)
+            texts.append(((int(xs.min()), max(0, int(ys.min()) - 12)), p[4] if len(p) > 4 else f"obj {p[0]}", c))
+    img = np.clip(img, 0, 255).astype(np.uint8)
+    return _draw_labels(img, texts) if texts else img
+
+
+def _draw_labels(img: np.ndarray, texts) -> np.ndarray:
+    """Text on a dark box at each ``((x, y), text, colour)``, with PIL's built-in bitmap font."""
+    from PIL import Image, ImageDraw  # only for text
+
+    im = Image.fromarray(img)
+    draw = ImageDraw.Draw(im)
+    for (x, y), text, c in texts:
+        box = draw.textbbox((x, y), text)
+        draw.rectangle((box[0] - 2, box[1] - 1, box[2] + 2, box[3] + 1), fill=(0, 0, 0))
+        draw.text((x, y), text, fill=tuple(int(v) for v in c))
+    return np.asarray(im)
+
+
+def caption(img: np.ndarray, text: str) -> np.ndarray:
+    """The image with a one-line caption bar on top (e.g. "ground truth" / "estimate")."""
+    from PIL import Image, ImageDraw  # only for text
+
+    bar = Image.new("RGB", (img.shape[1], 16), (0, 0, 0))
+    ImageDraw.Draw(bar).text((4, 2), text, fill=(255, 255, 255))
+    return np.concatenate([np.asarray(bar), img], axis=0)
 
 
 def _erode(m):

@@ -217,4 +217,4 @@ def test_ddp_with_a_time_budget_stops_every_process_at_the_same_step(data, tmp_p
                 proc.terminate()
             pytest.fail("DDP run with --max-minutes did not finish (the processes disagreed on when to stop)")
     st = json.loads((run / "train_state" / "flow.json").read_text())
-    assert st["progress"] == 1.0 and 1 < st["step"] < 100000
+    assert st["progress"] == 1.0 and 1 <= st["step"] < 100000  # both stopped by the budget (no step count: that is the clock)

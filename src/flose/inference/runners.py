@@ -18,7 +18,9 @@ Example folder (``flose predict --input DIR``), the megapose habit::
 
 from __future__ import annotations
 
+import hashlib
 import json
+import shutil
 import time
 from collections import defaultdict
 from pathlib import Path
@@ -29,19 +31,27 @@ from flose.errors import FloseInputError
 from flose.geometry.camera import depth_to_points
 from flose.geometry.mesh import compute_model_info
 from flose.geometry.render import Renderer
-from flose.inference.estimator import PoseEstimate, PoseEstimator, PoseRequest, StageTimes
+from flose.inference.estimator import PoseEstimator
+from flose.inference.types import MIN_MEDIAN_DEPTH_MM, PoseEstimate, PoseRequest, StageTimes
 from flose.io.bop import BopDataset, parse_camera, read_detections, write_results_csv
-from flose.io.files import atomic_write_bytes, read_depth, read_json, read_mask, read_rgb, write_json, write_png
+from flose.io.files import atomic_write_bytes, check_writable, read_depth, read_json, read_mask, read_rgb, write_json, write_png
 from flose.io.mesh import load_mesh, write_points_ply
 from flose.types import Estimate, Symmetries
 from flose.viz import grey_background, overlay_poses
 
 
+#: Example folders that ship with the package (``load_example("lmo_can")``).
+EXAMPLES_DIR = Path(__file__).resolve().parents[1] / "assets" / "examples"
+
+
 # ------------------------------------------------------------------------------------------ BOP split
-def _image_requests(ds: BopDataset, split: str, sc: int, im: int, targets: list, masks: str, dets: dict | None):
+def image_requests(ds: BopDataset, split: str, sc: int, im: int, targets: list, masks: str, dets: dict | None):
+    """The frame of image (sc, im) and one :class:`PoseRequest` per estimated instance of its targets (keys
+    ``(scene_id, im_id, obj_id, gt_id or "detK")``). Instances with an empty visible mask are returned in ``empty``
+    (their keys), not as requests."""
     info = ds.models_info
     fr = ds.frame(split, sc, im, rgb=True, depth=True, masks="mask_visib" if masks == "gt" else None)
-    reqs = []
+    reqs, empty = [], []
     for tg in targets:
         if tg.obj_id not in info:
             raise FloseInputError(ds.root / "models" / "models_info.json", f"object {tg.obj_id} of the targets is not in models_info",
@@ -53,6 +63,7 @@ def _image_requests(ds: BopDataset, split: str, sc: int, im: int, targets: list,
                     continue
                 m = fr.masks_visib.get(g.gt_id)
                 if m is None or not m.any():
+                    empty.append((sc, im, tg.obj_id, g.gt_id))
                     continue
                 reqs.append(PoseRequest(depth=fr.depth, camera=fr.camera, model=model, diameter=info[tg.obj_id].diameter,
                                         rgb=fr.rgb, mask=m, key=(sc, im, tg.obj_id, g.gt_id)))
@@ -62,7 +73,7 @@ def _image_requests(ds: BopDataset, split: str, sc: int, im: int, targets: list,
                 reqs.append(PoseRequest(depth=fr.depth, camera=fr.camera, model=model, diameter=info[tg.obj_id].diameter,
                                         rgb=fr.rgb, mask=d.mask, box=None if d.mask is not None else tuple(d.bbox),
                                         score=float(d.score), key=(sc, im, tg.obj_id, f"det{k}")))
-    return fr, reqs
+    return fr, reqs, empty
 
 
 def check_coverage(est: PoseEstimator, ds: BopDataset, obj_ids) -> list[int]:
@@ -70,15 +81,81 @@ def check_coverage(est: PoseEstimator, ds: BopDataset, obj_ids) -> list[int]:
     return [o for o in sorted(set(obj_ids)) if not est.covers(ds.model(o))]
 
 
+def _file_digest(path: Path | None) -> str | None:
+    if path is None or not Path(path).is_file():
+        return None
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16]
+
+
+class ResultsJournal:
+    """The append-only record of a dataset run (``FILE.csv.partial.jsonl``): a header line that fingerprints what
+    the results depend on, then one JSON line per finished image. A rerun resumes only when the header matches;
+    a line cut by an interruption is dropped (that image is redone)."""
+
+    def __init__(self, path: Path, fingerprint: dict):
+        self.path = Path(path)
+        self.fingerprint = fingerprint
+        self.header = {"flose_journal": 1, "fingerprint": fingerprint}
+
+    def open(self, resume: bool) -> dict[tuple[int, int], dict]:
+        """Start or resume; returns the finished images' records by (scene_id, im_id)."""
+        done: dict[tuple[int, int], dict] = {}
+        if resume and self.path.is_file():
+            lines = self.path.read_text().splitlines()
+            try:
+                head = json.loads(lines[0]) if lines else None
+            except json.JSONDecodeError:
+                head = None
+            if head != self.header:
+                theirs = (head or {}).get("fingerprint", {}) if isinstance(head, dict) else {}
+                diff = sorted(k for k in set(theirs) | set(self.fingerprint) if theirs.get(k) != self.fingerprint.get(k))
+                raise FloseInputError(self.path, "partial results of an earlier run were made with other settings "
+                                      f"({', '.join(diff) or 'an older format'} differ)",
+                                      "rerun with the same settings to resume, or pass --no-resume to start over")
+            good = [lines[0]]
+            for line in lines[1:]:
+                try:
+                    rec = json.loads(line)
+                except json.JSONDecodeError:
+                    continue
+                done[(rec["scene_id"], rec["im_id"])] = rec
+                good.append(line)
+            atomic_write_bytes(self.path, "".join(x + "\n" for x in good).encode())
+        else:
+            atomic_write_bytes(self.path, (json.dumps(self.header) + "\n").encode())
+        return done
+
+    def append(self, fh, rec: dict) -> None:
+        fh.write(json.dumps(rec) + "\n")
+        fh.flush()
+
+    def records(self) -> dict[tuple[int, int], dict]:
+        out = {}
+        for line in self.path.read_text().splitlines()[1:]:
+            try:
+                rec = json.loads(line)
+            except json.JSONDecodeError:
+                continue
+            out[(rec["scene_id"], rec["im_id"])] = rec
+        return out
+
+
 def predict_dataset(est: PoseEstimator, dataset: str | Path, split: str, out_csv: str | Path, *,
                     masks: str = "gt", detections: str | Path | None = None,
                     targets_filename: str = "test_targets_bop19.json", resume: bool = True, progress: bool = True,
-                    max_images: int | None = None, overlays_dir: str | Path | None = None) -> dict:
-    """Estimate every target of a BOP split; write the results CSV; return a summary (counts, stage times)."""
+                    max_images: int | None = None, overlays_dir: str | Path | None = None, strict: bool = False) -> dict:
+    """Estimate every target of a BOP split; write the results CSV, ``FILE.csv.summary.json`` (counts, stage times and
+    the inference settings) and, when images or instances were skipped, ``FILE.csv.skipped.jsonl``.
+
+    One bad image (unreadable depth or RGB, missing mask, bad camera) or instance is skipped and recorded, unless
+    ``strict``. A failed pose gives no CSV row (BOP counts it as a miss); low-confidence poses are written and counted.
+    """
     ds = BopDataset(dataset)
-    out_csv = Path(out_csv)
+    out_csv = check_writable(out_csv, "results CSV")
     if masks not in ("gt", "detections"):
         raise FloseInputError(None, f"unknown mask source {masks!r}", "use gt (mask_visib) or detections (with --detections FILE)")
+    if max_images is not None and max_images < 1:
+        raise FloseInputError(None, f"--max-images {max_images} is not positive", "pass a positive count, or leave it out for all")
     dets = None
     if detections is not None:
         dets = read_detections(detections)
@@ -86,11 +163,13 @@ def predict_dataset(est: PoseEstimator, dataset: str | Path, split: str, out_csv
     elif masks == "detections":
         raise FloseInputError(None, "--masks detections needs --detections FILE.json", "pass the BOP detections file")
     by_image = defaultdict(list)
-    for tg in ds.targets(split, targets_filename):
+    for tg in ds.targets(split, targets_filename, required=targets_filename != "test_targets_bop19.json"):
         by_image[(tg.scene_id, tg.im_id)].append(tg)
     images = sorted(by_image)
     if max_images:
         images = images[:max_images]
+    if not images:
+        raise FloseInputError(ds.root / split, "no target images to estimate", "check --split and the targets file")
     missing = check_coverage(est, ds, [tg.obj_id for k in images for tg in by_image[k]])
     if missing and not est.allow_unseen:
         raise FloseInputError(ds.root / "models", f"the checkpoint {est.run_dir} was not trained on objects {missing} of this dataset",
@@ -101,59 +180,64 @@ def predict_dataset(est: PoseEstimator, dataset: str | Path, split: str, out_csv
     for o in sorted({tg.obj_id for k in images for tg in by_image[k]}):
         est.prepare_object(ds.model(o), ds.models_info[o].diameter)
     t_prep = time.perf_counter() - t_prep
-    partial = out_csv.with_name(out_csv.name + ".partial.jsonl")
-    done: set[tuple[int, int]] = set()  # images already in the partial file
-    if resume and partial.is_file():
-        good = []
-        for line in partial.read_text().splitlines():
-            try:
-                rec = json.loads(line)
-            except json.JSONDecodeError:
-                continue  # a line cut by an interruption: that image is redone
-            done.add((rec["scene_id"], rec["im_id"]))
-            good.append(line)
-        # drop the cut line before appending (atomic rewrite of the complete records)
-        atomic_write_bytes(partial, "".join(x + "\n" for x in good).encode())
-    elif partial.exists():
-        partial.unlink()
+    fingerprint = {"dataset": str(ds.root.resolve()), "split": split, "targets": targets_filename,
+                   "targets_file": _file_digest(ds.root / targets_filename), "masks": masks,
+                   "detections": _file_digest(Path(detections)) if detections is not None else None,
+                   "checkpoint": est.checkpoint_digest(), "config": est.config.to_dict(), "max_images": max_images}
+    journal = ResultsJournal(out_csv.with_name(out_csv.name + ".partial.jsonl"), fingerprint)
+    skipped_path = out_csv.with_name(out_csv.name + ".skipped.jsonl")
+    done = journal.open(resume)
+    if not done and skipped_path.exists():
+        skipped_path.unlink()
     todo = [k for k in images if k not in done]
     stage = StageTimes()
     it = todo
     if progress:
-        from tqdm import tqdm
+        from tqdm import tqdm  # only for the progress bar
 
         it = tqdm(todo, desc="predict", unit="img")
     renderer = None
-    n_fail = 0
-    partial.parent.mkdir(parents=True, exist_ok=True)
-    with open(partial, "a") as fh:
+    n_fail = n_low = 0
+    skips: list[dict] = []
+    with open(journal.path, "a") as fh:
         for sc, im in it:
-            fr, reqs = _image_requests(ds, split, sc, im, by_image[(sc, im)], masks, dets)
+            try:
+                fr, reqs, empty = image_requests(ds, split, sc, im, by_image[(sc, im)], masks, dets)
+            except FloseInputError as e:
+                if strict:
+                    raise
+                skips.append({"scene_id": sc, "im_id": im, "reason": str(e)})
+                journal.append(fh, {"scene_id": sc, "im_id": im, "time": 0.0, "rows": [], "skipped": str(e)})
+                continue
+            skips += [{"scene_id": k[0], "im_id": k[1], "obj_id": k[2], "gt_id": k[3], "reason": "empty visible mask"}
+                      for k in empty]
             t0 = time.perf_counter()
             ests = est.estimate(reqs)
             dt = time.perf_counter() - t0
             rows = []
             for r, e in zip(reqs, ests):
                 stage.add(e)
-                if not e.ok:  # no pose: no row (BOP counts a missing estimate as a miss)
+                if e.status == "failed":  # no pose: no row (BOP counts a missing estimate as a miss)
                     n_fail += 1
+                    skips.append({"scene_id": sc, "im_id": im, "obj_id": int(r.model.obj_id), "key": str(r.key),
+                                  "reason": f"no pose: {e.message}"})
                     continue
-                rows.append({"obj_id": r.key[2], "score": e.score, "R": e.R.reshape(9).tolist(), "t": e.t.tolist(), "ok": e.ok})
-            fh.write(json.dumps({"scene_id": sc, "im_id": im, "time": dt, "rows": rows}) + "\n")
-            fh.flush()
+                n_low += e.status == "low_confidence"
+                rows.append({"obj_id": int(r.model.obj_id), "score": e.score, "R": e.R.reshape(9).tolist(),
+                             "t": e.t.tolist(), "status": e.status})
+            journal.append(fh, {"scene_id": sc, "im_id": im, "time": dt, "rows": rows})
             if overlays_dir is not None:
                 if renderer is None:
                     renderer = Renderer({o: ds.model(o) for o in ds.models_info})
-                poses = [(r.key[2], e.R, e.t, None) for r, e in zip(reqs, ests) if e.ok]
+                poses = [(int(r.model.obj_id), e.R, e.t, None, f"obj {int(r.model.obj_id)} {e.score:.2f}")
+                         for r, e in zip(reqs, ests) if e.ok]
                 write_png(Path(overlays_dir) / f"{sc:06d}_{im:06d}.png", overlay_poses(fr.rgb, fr.depth, fr.camera.K, poses, renderer))
+    if skips:
+        with open(skipped_path, "a") as fh:
+            for s_ in skips:
+                fh.write(json.dumps(s_) + "\n")
     # the final CSV: every image in order (resumed ones with their recorded times)
-    recs = {}
-    for line in partial.read_text().splitlines():
-        try:
-            rec = json.loads(line)
-        except json.JSONDecodeError:
-            continue
-        recs[(rec["scene_id"], rec["im_id"])] = rec
+    recs = journal.records()
     estimates = []
     for key in images:
         rec = recs.get(key)
@@ -163,41 +247,78 @@ def predict_dataset(est: PoseEstimator, dataset: str | Path, split: str, out_csv
             estimates.append(Estimate(key[0], key[1], int(r["obj_id"]), float(r["score"]), np.asarray(r["R"]).reshape(3, 3),
                                       np.asarray(r["t"]), float(rec["time"])))
     write_results_csv(out_csv, estimates)
-    partial.unlink()
-    return {"images": len(images), "resumed_images": len(images) - len(todo), "estimates": len(estimates),
-            "failed": n_fail, "mean_seconds_per_object": stage.mean(), "objects_timed": stage.n,
-            "mean_seconds_per_image": float(np.mean([recs[k]["time"] for k in images if k in recs])) if recs else 0.0,
-            "object_preparation_s": t_prep, "csv": str(out_csv)}
+    timed = [recs[k]["time"] for k in images if k in recs and "skipped" not in recs[k]]
+    summary = {"images": len(images), "resumed_images": len(images) - len(todo), "estimates": len(estimates),
+               "failed": n_fail, "low_confidence": n_low, "skipped_images": sum(1 for k in images if "skipped" in recs.get(k, {})),
+               "skipped": len(skips), "skip_reasons": [s_["reason"] for s_ in skips[:5]],
+               "mean_seconds_per_object": stage.mean(), "objects_timed": stage.n,
+               "mean_seconds_per_image": float(np.mean(timed)) if timed else 0.0,
+               "object_preparation_s": t_prep, "csv": str(out_csv), "inference_config": est.config.to_dict(),
+               "checkpoint": str(est.run_dir)}
+    write_json(out_csv.with_name(out_csv.name + ".summary.json"), summary)
+    journal.path.unlink()
+    return summary
 
 
 # ------------------------------------------------------------------------------------------ example folder
+def _diameter(obj: dict, model, model_p: Path, obj_p: Path) -> float:
+    """The object's diameter (mm) from object.json, checked against the mesh, or the mesh's own."""
+    mesh_d = compute_model_info(model, Symmetries()).diameter
+    if mesh_d < 5.0:
+        raise FloseInputError(model_p, f"mesh is {mesh_d:.3g} units across: it looks like metres", "scale the mesh to millimetres (x 1000)")
+    if obj.get("diameter") is None:
+        return mesh_d
+    try:
+        d = float(obj["diameter"])
+    except (TypeError, ValueError):
+        raise FloseInputError(obj_p, f"diameter {obj['diameter']!r} is not a number", "give the diameter in mm, or leave it out") from None
+    if not np.isfinite(d) or d <= 0:
+        raise FloseInputError(obj_p, f"diameter {obj['diameter']!r} is not a positive length", "give the diameter in mm, or leave it out")
+    if d < 5.0:
+        raise FloseInputError(obj_p, f"diameter {d:.3g}: it looks like metres", "give the diameter in mm (x 1000)")
+    if not 0.5 < d / mesh_d < 2.0:
+        raise FloseInputError(obj_p, f"diameter {d:.1f} mm disagrees with the mesh ({mesh_d:.1f} mm across)",
+                              "fix the diameter, or leave it out to use the mesh's")
+    return d
+
+
 def load_example(in_dir: str | Path) -> PoseRequest:
-    """Read a user's example folder (see the module docstring) into a :class:`PoseRequest`."""
+    """Read a user's example folder (see the module docstring), or a bundled one by name (``"lmo_can"``: a real
+    LM-O image), into a :class:`PoseRequest` (key: the folder). The model's obj_id is object.json's, else 0
+    (unknown)."""
     d = Path(in_dir)
+    if not d.is_dir() and (EXAMPLES_DIR / str(in_dir)).is_dir():
+        d = EXAMPLES_DIR / str(in_dir)  # a bundled example by name, e.g. "lmo_can"
     if not d.is_dir():
         raise FloseInputError(d, "input folder not found", "pass a folder with rgb.png, depth.png, camera.json, model.ply, mask.png")
     cam_p = d / "camera.json"
     if not cam_p.is_file():
         raise FloseInputError(cam_p, "camera.json missing", 'write {"cam_K": [fx,0,cx,0,fy,cy,0,0,1], "depth_scale": 1.0}')
-    rgb = read_rgb(d / "rgb.png") if (d / "rgb.png").is_file() else None
+    rgb_p = next((d / n for n in ("rgb.png", "rgb.jpg", "rgb.jpeg") if (d / n).is_file()), None)
+    rgb = read_rgb(rgb_p) if rgb_p is not None else None
     cam = parse_camera(read_json(cam_p, "camera.json"), cam_p)
     depth = read_depth(d / "depth.png", cam.depth_scale)
     H, W = depth.shape
     cam = type(cam)(K=cam.K, width=W, height=H, depth_scale=cam.depth_scale)
     if rgb is not None and rgb.shape[:2] != depth.shape:
-        raise FloseInputError(d / "rgb.png", f"rgb {rgb.shape[:2]} and depth {depth.shape} differ in size", "register the depth to the RGB image")
+        raise FloseInputError(rgb_p, f"rgb {rgb.shape[:2]} and depth {depth.shape} differ in size", "register the depth to the RGB image")
     valid = depth[depth > 0]
-    if valid.size and float(np.median(valid)) < 20.0:
+    if valid.size and float(np.median(valid)) < MIN_MEDIAN_DEPTH_MM:
         raise FloseInputError(d / "depth.png", f"median depth is {float(np.median(valid)):.3g} mm: the units look like metres",
                               "set depth_scale in camera.json so that png * depth_scale is in mm")
     model_p = next((d / n for n in ("model.ply", "model.obj", "mesh.ply", "mesh.obj") if (d / n).is_file()), None)
     if model_p is None:
         raise FloseInputError(d / "model.ply", "object mesh missing", "copy the object's mesh (mm) as model.ply")
-    obj = read_json(d / "object.json", "object.json") if (d / "object.json").is_file() else {}
-    model = load_mesh(model_p, int(obj.get("obj_id", 1)))
-    diameter = float(obj.get("diameter") or compute_model_info(model, Symmetries()).diameter)
-    if diameter < 5.0:
-        raise FloseInputError(model_p, f"mesh is {diameter:.3g} units across: it looks like metres", "scale the mesh to millimetres")
+    obj_p = d / "object.json"
+    obj = read_json(obj_p, "object.json") if obj_p.is_file() else {}
+    if not isinstance(obj, dict):
+        raise FloseInputError(obj_p, "object.json is not a JSON object", 'write {"obj_id": 1, "diameter": 120.5}')
+    try:
+        obj_id = int(obj.get("obj_id", 0))
+    except (TypeError, ValueError):
+        raise FloseInputError(obj_p, f"obj_id {obj.get('obj_id')!r} is not an integer", "give the BOP object id, or leave it out") from None
+    model = load_mesh(model_p, obj_id)
+    diameter = _diameter(obj, model, model_p, obj_p)
     mask = box = None
     if (d / "mask.png").is_file():
         mask = read_mask(d / "mask.png", depth.shape)
@@ -209,19 +330,30 @@ def load_example(in_dir: str | Path) -> PoseRequest:
             raise FloseInputError(d / "inputs.json", "box missing or not [x, y, w, h]", 'write {"box": [x, y, w, h]} in pixels')
     else:
         raise FloseInputError(d / "mask.png", "no mask.png and no inputs.json with a box", "add the object's mask or a box")
-    return PoseRequest(depth=depth, camera=cam, model=model, diameter=diameter, rgb=rgb, mask=mask, box=box, key=str(d))
+    try:
+        return PoseRequest(depth=depth, camera=cam, model=model, diameter=diameter, rgb=rgb, mask=mask, box=box, key=str(d))
+    except FloseInputError as e:
+        raise FloseInputError(d, e.problem, e.fix, field=e.field) from None
 
 
-def predict_example(est: PoseEstimator, in_dir: str | Path, out_dir: str | Path) -> PoseEstimate:
-    """Estimate the pose in an example folder; write pose.json, overlay.png and scene.ply to ``out_dir``."""
-    req = load_example(in_dir)
-    e = est.estimate([req])[0]
+def predict_example(est: PoseEstimator, in_dir: str | Path, out_dir: str | Path,
+                    request: PoseRequest | None = None) -> PoseEstimate:
+    """Estimate the pose in an example folder; write pose.json (with the inference settings), overlay.png (labelled)
+    and scene.ply to ``out_dir``. pose.json's obj_id: object.json's, else the id the checkpoint was trained on this
+    mesh under, else null."""
     out = Path(out_dir)
-    write_json(out / "pose.json", {**e.to_json(), "input": str(Path(in_dir).resolve()), "checkpoint": str(est.run_dir),
-                                   "steps": est.steps, "solver": est.solver})
-    oid = int(req.model.obj_id)
+    if out.exists() and not out.is_dir():
+        raise FloseInputError(out, "output folder is a file", "pass a folder for pose.json, overlay.png and scene.ply")
+    check_writable(out / "pose.json", "output folder")
+    req = request if request is not None else load_example(in_dir)
+    e = est.estimate([req])[0]
+    oid = int(req.model.obj_id) or est.object_id(req.model)
+    write_json(out / "pose.json", {**e.to_json(), "obj_id": oid, "input": str(Path(in_dir).resolve()),
+                                   "checkpoint": str(est.run_dir), "inference_config": est.config.to_dict()})
     if e.ok:
-        img = overlay_poses(req.rgb, req.depth, req.camera.K, [(oid, e.R, e.t, None)], Renderer({oid: req.model}))
+        label = f"obj {oid if oid is not None else '?'} score {e.score:.2f}" + (" LOW" if e.status == "low_confidence" else "")
+        img = overlay_poses(req.rgb, req.depth, req.camera.K, [(int(req.model.obj_id), e.R, e.t, None, label)],
+                            Renderer({int(req.model.obj_id): req.model}))
     else:
         img = grey_background(req.rgb, req.depth, req.depth.shape)
     write_png(out / "overlay.png", img)
@@ -239,8 +371,6 @@ def write_example(dataset: str | Path, split: str, scene_id: int, im_id: int, ou
                   gt_id: int | None = None) -> Path:
     """Lay out one annotated BOP instance as an example folder (rgb.png, depth.png, camera.json, mask.png from
     mask_visib, model.ply, object.json with the GT pose for reference). ``gt_id`` None: the most visible one."""
-    import shutil
-
     ds = BopDataset(dataset)
     fr = ds.frame(split, scene_id, im_id, masks="mask_visib")
     if not fr.gts:

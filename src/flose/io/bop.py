@@ -73,6 +73,12 @@ def parse_camera(entry: dict, path, where: str = "", width: int | None = None, h
     return Camera(K=K, width=w, height=h, depth_scale=ds)
 
 
+def read_camera(path: str | Path) -> Camera:
+    """A camera JSON file (a ``camera.json`` with ``cam_K`` and ``depth_scale``, as in an example folder or a BOP
+    dataset root) -> Camera (K in px, depth_scale: depth_mm = png * depth_scale)."""
+    return parse_camera(read_json(path, "camera file"), path)
+
+
 def parse_models_info(data: dict, path) -> dict[int, ModelInfo]:
     if not isinstance(data, dict):
         raise FloseInputError(path, "models_info.json is not an object {obj_id: {...}}", "see BOP models_info.json")
@@ -84,8 +90,11 @@ def parse_models_info(data: dict, path) -> dict[int, ModelInfo]:
             raise FloseInputError(path, f"key {k!r} is not an object id", "keys are integer obj_ids") from None
         if not isinstance(e, dict) or "diameter" not in e:
             raise FloseInputError(path, f"obj {oid}: diameter missing", "run `flose check` or compute it as the max vertex distance (mm)")
-        d = float(e["diameter"])
-        if not (d > 0):
+        try:
+            d = float(e["diameter"])
+        except (TypeError, ValueError):
+            raise FloseInputError(path, f"obj {oid}: diameter {e['diameter']!r} is not a number", "diameter in mm") from None
+        if not (d > 0 and math.isfinite(d)):
             raise FloseInputError(path, f"obj {oid}: diameter {d} is not positive", "diameter in mm")
         mn = np.array([e.get("min_x", 0.0), e.get("min_y", 0.0), e.get("min_z", 0.0)], dtype=np.float64)
         sz = np.array([e.get("size_x", 0.0), e.get("size_y", 0.0), e.get("size_z", 0.0)], dtype=np.float64)
@@ -250,8 +259,14 @@ class BopDataset:
                 store[g.gt_id] = read_mask(p, shape)
         return fr
 
-    def targets(self, split: str | None = None, filename: str = "test_targets_bop19.json") -> list[Target]:
+    def targets(self, split: str | None = None, filename: str = "test_targets_bop19.json",
+                required: bool = False) -> list[Target]:
+        """The targets of ``filename`` in the dataset root; when the file is absent (and not ``required``), every GT
+        instance of every image of ``split``."""
         p = self.root / filename
+        if not p.is_file() and required:
+            raise FloseInputError(p, "targets file not found", f"check the name; the dataset root has "
+                                  f"{sorted(x.name for x in self.root.glob('*targets*.json')) or 'no targets files'}")
         if not p.is_file() and split is not None:
             # no targets file: every GT instance of every image of the split is a target
             out = []
@@ -381,6 +396,9 @@ def read_detections(path: str | Path) -> dict[tuple[int, int], list[Detection]]:
             bbox = tuple(float(v) for v in d["bbox"])
         except (KeyError, TypeError, ValueError):
             raise FloseInputError(path, f"entry {i}: needs scene_id, image_id, category_id, bbox", "BOP default detections format") from None
+        if not (math.isfinite(score) and score >= 0.0) or len(bbox) != 4 or not all(math.isfinite(v) for v in bbox):
+            raise FloseInputError(path, f"entry {i}: score {score} or bbox {list(bbox)} is not finite (score >= 0, "
+                                  "bbox [x, y, w, h] px)", "fix or regenerate the detections file")
         m = None
         seg = d.get("segmentation")
         if seg is not None:

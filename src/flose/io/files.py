@@ -31,20 +31,42 @@ _UMASK = os.umask(0)
 os.umask(_UMASK)
 
 
-def atomic_write_bytes(path: str | Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` via a temporary file in the same folder and ``os.replace`` (no half-written files)."""
+def atomic_write_bytes(path: str | Path, data: bytes, fsync: bool = True) -> None:
+    """Write ``data`` to ``path`` via a temporary file in the same folder and ``os.replace``: readers see the old
+    file or the new one, never half of one. The one atomic writer of the package. ``fsync``: flush the data to disk
+    before the rename, so a crash cannot leave an empty file under the final name (off only for bulk files that
+    can be regenerated, such as rendered dataset images)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix="." + path.name + ".", suffix=".tmp")
     try:
         with os.fdopen(fd, "wb") as f:
             f.write(data)
+            if fsync:
+                f.flush()
+                os.fsync(f.fileno())
         os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp creates 0600; give the file the permissions open() would
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+
+
+def check_writable(path: str | Path, what: str = "output file") -> Path:
+    """Fail early, before any work, when ``path`` cannot be written as a file: it is a folder, or a parent is a
+    file, or the nearest existing parent is not writable. Returns the path."""
+    path = Path(path)
+    if path.is_dir():
+        raise FloseInputError(path, f"{what} is a folder", "pass a file name, e.g. results/flose_lmo-test.csv")
+    parent = path.parent
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir():
+        raise FloseInputError(path, f"{what} lies under {parent}, which is a file", "pass a path inside a folder")
+    if not os.access(parent, os.W_OK):
+        raise FloseInputError(path, f"{parent} is not writable", "pass an output path in a folder you can write to")
+    return path
 
 
 def _to_jsonable(o):
