@@ -29,7 +29,7 @@ from pathlib import Path
 import torch
 
 from flose.flow.cfm import euler_sample
-from flose.flow.dit import DiTConfig, FlowDiT, count_parameters
+from flose.flow.dit import DiTConfig, FlowDiT
 from flose.flow.encoding import l2_normalize
 
 
@@ -86,7 +86,7 @@ def bench_forward(preset, N, dtype, device, repeats, warmup):
         cond = model.prepare(feats, coords, normals, N)
         fwd = _time(lambda: model(x, t, cond), device, repeats, warmup)
     return {
-        "preset": preset, "params": count_parameters(model), "N": N, "M": 2 * N, "dtype": dtype,
+        "preset": preset, "params": sum(p.numel() for p in model.parameters()), "N": N, "M": 2 * N, "dtype": dtype,
         "forward_ms_median": 1e3 * statistics.median(fwd), "forward_ms_min": 1e3 * min(fwd),
         "prepare_ms_median": 1e3 * statistics.median(prep), "repeats": repeats,
     }

@@ -1,7 +1,7 @@
-"""Speed and memory of the overlap encoder Phi (flose.features.overlap).
+"""Speed and memory of the overlap encoder Phi (flose.features.overlap.encoder).
 
 For every preset (cpu, paper), points per cloud N and dtype (fp32, bf16 autocast) this measures, on a
-batch of toy samples (box-with-bump surfaces, see ``make_toy_overlap_batch``):
+batch of toy samples (box-with-bump surfaces, see ``tests.helpers.toy_overlap.make_toy_overlap_batch``):
 
 * ``fwd_s`` / ``bwd_s``: one training forward (train mode, with grad) and its backward (BCE on both clouds);
 * ``infer_s``: ``model.features`` in eval mode under ``torch.inference_mode``;
@@ -13,7 +13,8 @@ batch of toy samples (box-with-bump surfaces, see ``make_toy_overlap_batch``):
 
 bf16 on CPUs without AVX512-BF16/AMX is emulated and very slow; configurations whose estimated step time
 (fp32 time x the measured bf16/fp32 matmul slowdown) exceeds ``--max-seconds`` are skipped and recorded
-as such. Run ``python benchmarks/bench_overlap.py --out results/bench_overlap.json``.
+as such. Run it from the repository root as a module (it imports the toy task from ``tests.helpers``):
+``python -m benchmarks.bench_overlap --out results/bench_overlap.json``.
 """
 
 from __future__ import annotations
@@ -26,8 +27,19 @@ import resource
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import torch
+
+from flose.features.overlap.encoder import OverlapEncoder
+from flose.features.overlap.layers import (
+    MLP, CrossCloudBlock, GridPooling, GridUnpooling, SerializedAttention, VoxelConv,
+)
+from flose.features.overlap.levels import build_levels
+from flose.features.overlap.losses import overlap_loss
+from tests.helpers.toy_overlap import make_toy_overlap_batch
+
+REPO = Path(__file__).resolve().parents[1]
 
 
 def _rss_mb() -> float:
@@ -40,8 +52,6 @@ def _maxrss_mb() -> float:
 
 
 def _component_hooks(model):
-    from flose.features.overlap import GridPooling, GridUnpooling, CrossCloudBlock, MLP, SerializedAttention, VoxelConv
-
     kinds = {VoxelConv: "cpe_conv", SerializedAttention: "patch_attn", CrossCloudBlock: "cross_block", MLP: "mlp",
              GridPooling: "pool", GridUnpooling: "unpool"}
     acc: dict[str, float] = {}
@@ -61,8 +71,6 @@ def _component_hooks(model):
 
 
 def run_one(preset_name: str, n: int, batch: int, dtype: str, device: str, repeats: int, warmup: int) -> dict:
-    from flose.features.overlap import OverlapEncoder, build_levels, count_parameters, make_toy_overlap_batch, overlap_loss
-
     torch.manual_seed(0)
     model = OverlapEncoder(preset_name).to(device)
     data = make_toy_overlap_batch(batch, n, generator=torch.Generator().manual_seed(0))
@@ -126,7 +134,7 @@ def run_one(preset_name: str, n: int, batch: int, dtype: str, device: str, repea
     med = lambda v: sorted(v)[len(v) // 2]
     return {
         "preset": preset_name, "n_per_cloud": n, "batch": batch, "dtype": dtype, "device": device,
-        "params": count_parameters(model), "fwd_s": med(fwd), "bwd_s": med(bwd), "step_s": med(fwd) + med(bwd),
+        "params": sum(p.numel() for p in model.parameters() if p.requires_grad), "fwd_s": med(fwd), "bwd_s": med(bwd), "step_s": med(fwd) + med(bwd),
         "infer_s": med(inf), "peak_mb": round(peak, 1), "points_per_level": [lv.num_points for lv in levels],
         "share_of_forward": share, "threads": torch.get_num_threads(),
     }
@@ -186,9 +194,9 @@ def main() -> None:
                     results.append(rec)
                     continue
                 one = dict(preset_name=preset_name, n=n, batch=a.batch, dtype=dtype, device=a.device, repeats=a.repeats, warmup=a.warmup)
-                cmd = [sys.executable, __file__, "--out", "-", "--one", json.dumps(one)] + (["--threads", str(a.threads)] if a.threads else [])
+                cmd = [sys.executable, "-m", "benchmarks.bench_overlap", "--out", "-", "--one", json.dumps(one)] + (["--threads", str(a.threads)] if a.threads else [])
                 try:
-                    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=a.max_seconds * (a.warmup + 2 * a.repeats + 2) + 60)
+                    proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=a.max_seconds * (a.warmup + 2 * a.repeats + 2) + 60)
                     line = next((l for l in proc.stdout.splitlines() if l.startswith("RESULT ")), None)
                     rec = json.loads(line[7:]) if line else {"preset": preset_name, "n_per_cloud": n, "dtype": dtype, "error": proc.stderr[-2000:]}
                 except subprocess.TimeoutExpired:

@@ -26,7 +26,7 @@ from pathlib import Path
 
 import torch
 
-from flose.features.overlap import feature_partners, overlap_f1
+from flose.features.overlap.losses import feature_partners, overlap_f1
 from flose.checkpoint import load_checkpoint
 from flose.training import TrainData
 

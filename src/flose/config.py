@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field, fields, replace
 
-from flose.features.overlap import OverlapEncoderConfig
+from flose.features.overlap.config import OverlapEncoderConfig
 from flose.flow.dit import DiTConfig
 
 

@@ -13,7 +13,8 @@ from torch import nn
 
 from flose.config import FloseConfig
 from flose.samples import PointSample
-from flose.features.overlap import OverlapEncoder, correspondence_loss, overlap_loss
+from flose.features.overlap.encoder import OverlapEncoder
+from flose.features.overlap.losses import correspondence_loss, overlap_loss
 from flose.flow.cfm import cfm_loss, euler_sample, loss_weight, noise_like, sample_time
 from flose.flow.dit import FlowCondition, FlowDiT
 from flose.flow.encoding import fuse_features

@@ -17,7 +17,7 @@ from flose.flow.cfm import (
     sample_time,
     velocity_target,
 )
-from flose.flow.dit import Attention, DiTConfig, FlowCondition, FlowDiT, count_parameters
+from flose.flow.dit import Attention, DiTConfig, FlowCondition, FlowDiT
 from flose.flow.encoding import (
     COND_DIM,
     XI_DIM,
@@ -29,6 +29,7 @@ from flose.flow.encoding import (
     make_flag,
     stack_parts,
 )
+from tests.helpers.nn import count_parameters
 
 
 # --------------------------------------------------------------------------------------------------

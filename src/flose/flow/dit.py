@@ -68,7 +68,7 @@ from .encoding import PositionalEncoder, make_flag
 from flose.flow.cfm import output_to_velocity
 
 __all__ = ["DiTConfig", "FlowCondition", "FlowDiT", "PartwiseAttention", "GlobalAttention",
-           "Attention", "count_parameters", "timestep_embedding"]
+           "Attention", "timestep_embedding"]
 
 
 # --------------------------------------------------------------------------------------------------
@@ -305,10 +305,6 @@ class FlowCondition:
         return FlowCondition(self.h0.detach(), self.n_query)
 
 
-def count_parameters(module: nn.Module) -> int:
-    return sum(p.numel() for p in module.parameters())
-
-
 class FlowDiT(nn.Module):
     """The flow network ``Psi(t, x_t | C) -> v_hat``; see the module docstring for the API."""
 
@@ -358,7 +354,7 @@ class FlowDiT(nn.Module):
         nn.init.zeros_(self.head[-1].weight)
 
     def num_parameters(self) -> int:
-        return count_parameters(self)
+        return sum(p.numel() for p in self.parameters())
 
     # -- inputs -------------------------------------------------------------------------------------
     def _part_ids(self, B: int, M: int, n_query: int, device) -> Tensor:

@@ -25,7 +25,7 @@ from torch.nn.parallel import DistributedDataParallel as DDP
 from flose.checkpoint import load_safetensors, load_weights, save_safetensors
 from flose.config import FloseConfig
 from flose.errors import FloseInputError
-from flose.features.overlap import match_recall, overlap_f1
+from flose.features.overlap.losses import match_recall, overlap_f1
 from flose.io.files import write_json
 from flose.model import FloseModel
 from flose.training.data import TrainData
