@@ -150,7 +150,9 @@ def real_targets(root):
 
 def bench_real(backend, reals, args, settings):
     """Discriminability on real images: real target crop vs features of renderings of the real model."""
-    from flose.features.appearance import PCAProjector, query_features, target_features
+    from flose.features.appearance.pca import PCAProjector
+    from flose.features.appearance.query import query_features
+    from flose.features.appearance.target import target_features
     from flose.geometry.render import Renderer
 
     res = {}
@@ -184,7 +186,10 @@ def _mean_dicts(ds):
 
 
 def bench_backend(spec, objects, args):
-    from flose.features.appearance import PCAProjector, ViewSettings, make_backend, query_features, target_features
+    from flose.features.appearance.pca import PCAProjector
+    from flose.features.appearance.query import ViewSettings, query_features
+    from flose.features.appearance.registry import make_backend
+    from flose.features.appearance.target import target_features
     from flose.geometry.render import Renderer
 
     t = time.perf_counter()
@@ -246,8 +251,8 @@ def time_random_dinov2(size, objects, args):
     import torch
     from transformers import Dinov2Config, Dinov2Model
 
-    from flose.features.appearance import ViewSettings, query_features
-    from flose.features.backends.dinov2 import ARCHS, Dinov2Backend
+    from flose.features.appearance.backends.dinov2 import ARCHS, Dinov2Backend
+    from flose.features.appearance.query import ViewSettings, query_features
 
     from flose.geometry.render import Renderer
 

@@ -36,7 +36,10 @@ import torch
 
 from flose.errors import FloseInputError
 from flose.checkpoint import load_checkpoint
-from flose.features.appearance import PCAProjector, make_backend, query_features, target_features
+from flose.features.appearance.pca import PCAProjector
+from flose.features.appearance.query import query_features
+from flose.features.appearance.registry import make_backend
+from flose.features.appearance.target import target_features
 from flose.geometry.mesh import mesh_fingerprint
 from flose.geometry.render import ModelScene
 from flose.geometry.rigid import invert

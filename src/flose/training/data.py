@@ -22,7 +22,10 @@ import torch
 from flose.checkpoint import PHASES, load_safetensors, save_safetensors
 from flose.config import FloseConfig
 from flose.errors import FloseInputError
-from flose.features.appearance import PCAProjector, make_backend, query_features, target_features
+from flose.features.appearance.pca import PCAProjector
+from flose.features.appearance.query import query_features
+from flose.features.appearance.registry import make_backend
+from flose.features.appearance.target import target_features
 from flose.flow.cfm import sample_time
 from flose.io.bop import BopDataset
 from flose.model import collate

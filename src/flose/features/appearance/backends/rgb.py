@@ -11,17 +11,16 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import torch
+import torch.nn.functional as F
 
-from flose.features.appearance import BaseBackend
+from flose.features.appearance.backend import BaseBackend
 
 SIGMAS = (0.0, 2.0, 6.0)
 STD_SIGMA = 4.0
 
 
 def _gauss_blur(x, sigma: float):
-    import torch
-    import torch.nn.functional as F
-
     if sigma <= 0:
         return x
     r = int(math.ceil(3 * sigma))
@@ -36,8 +35,6 @@ def _gauss_blur(x, sigma: float):
 
 
 def _hsv_feats(rgb):
-    import torch
-
     r, g, b = rgb[:, 0], rgb[:, 1], rgb[:, 2]
     mx, _ = rgb.max(1)
     mn, _ = rgb.min(1)
@@ -69,8 +66,6 @@ class RGBBackend(BaseBackend):
         return f"s{SIGMAS}-std{STD_SIGMA}"
 
     def _forward(self, x) -> np.ndarray:
-        import torch
-
         with torch.no_grad():
             parts = []
             for s in SIGMAS:

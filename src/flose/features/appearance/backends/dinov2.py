@@ -1,9 +1,18 @@
 """``dinov2``: DINOv2 patch features through Hugging Face ``transformers`` (the paper's VFM).
 
-``dinov2:giant`` (or small/base/large) loads ``facebook/dinov2-<size>``; ``dinov2:/dir`` loads a local
-``save_pretrained`` directory (``config.json`` + ``model.safetensors``), e.g. one fetched on a machine
-with internet by ``huggingface-cli download facebook/dinov2-giant --local-dir /dir``.  Models with
-register tokens (``Dinov2WithRegistersModel``, ``facebook/dinov2-with-registers-*``) work too.
+``dinov2:giant`` (or small/base/large) loads ``facebook/dinov2-<size>`` from the local Hugging Face
+cache or the hub; ``dinov2:/dir`` loads a local ``save_pretrained`` directory (``config.json`` +
+``model.safetensors``).  Models with register tokens (``Dinov2WithRegistersModel``,
+``facebook/dinov2-with-registers-*``) work too.
+
+Real DINOv2 weights (the hub is not reachable from every machine): on a machine with internet::
+
+    pip install -U "huggingface_hub[cli]"
+    huggingface-cli download facebook/dinov2-giant --local-dir /data/weights/dinov2-giant
+    # (or: hf download facebook/dinov2-giant --local-dir /data/weights/dinov2-giant)
+
+copy that directory (``config.json`` + ``model.safetensors``) to the target machine and select it
+with ``--appearance dinov2:/data/weights/dinov2-giant`` (Python: ``make_backend("dinov2:/data/...")``).
 
 Input: RGB resized to ``input_size`` (default 448, a multiple of 14; the position embeddings are
 interpolated by the model), ImageNet mean/std normalisation.  Output: the last layer's patch tokens
@@ -17,9 +26,10 @@ import hashlib
 import os
 
 import numpy as np
+import torch
 
 from flose.errors import FloseInputError
-from flose.features.appearance import BaseBackend
+from flose.features.appearance.backend import BaseBackend
 
 SIZES = {s: f"facebook/dinov2-{s}" for s in ("small", "base", "large", "giant")}
 #: Architecture of the official checkpoints (``Dinov2Config`` kwargs), e.g. to time a random-weight model.
@@ -44,12 +54,10 @@ class Dinov2Backend(BaseBackend):
 
     def __init__(self, arg: str | None = None, input_size: int = 448, device: str | None = None,
                  dtype: str = "float32", batch_size: int = 4, model=None):
-        import torch
-
         src = SIZES.get(arg or "giant", arg)
         self.source = src
         if model is None:  # else: an already built transformers Dinov2 model (tests, benchmarks)
-            try:
+            try:  # transformers is optional and slow to import: only when this backend is built
                 from transformers import AutoModel
             except ImportError:
                 raise FloseInputError(None, "the dinov2 appearance backend needs the package transformers",
@@ -88,8 +96,6 @@ class Dinov2Backend(BaseBackend):
         return self._fp
 
     def _forward(self, x) -> np.ndarray:
-        import torch
-
         B, _, H, W = x.shape
         h, w = H // self.patch, W // self.patch
         x = ((x - self._mean) / self._std).to(self.device, self.torch_dtype)

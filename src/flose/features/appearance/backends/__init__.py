@@ -1,0 +1,1 @@
+"""The built-in appearance backends, one module each, registered by :mod:`flose.features.appearance.registry`."""

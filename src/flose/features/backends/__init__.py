@@ -1,1 +1,0 @@
-"""Appearance backends for :mod:`flose.features.appearance` (imported lazily through its registry)."""
