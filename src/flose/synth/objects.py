@@ -1,4 +1,4 @@
-"""Built-in procedural objects (millimetres) and their symmetries.
+"""The catalogue of built-in procedural objects (millimetres), each with its BOP symmetry annotation.
 
 The set is small but covers the cases a 6D pose method must handle (see :data:`BUILTIN_NAMES`):
 
@@ -33,6 +33,9 @@ import math
 
 import numpy as np
 
+from flose.geometry.rigid import axis_angle_to_R, make_T
+from flose.synth.meshgen import arc, finish, icosphere, in_box, orient_outward, revolve, tube, voxel_surface
+from flose.synth.textures import hsv_to_rgb
 from flose.types import ObjectModel, Symmetries
 
 __all__ = ["BUILTIN_NAMES", "builtin_objects"]
@@ -51,267 +54,6 @@ BUILTIN_NAMES: dict[int, str] = {
     7: "bunny",
 }
 
-
-# ---------------------------------------------------------------------------------------------
-# Mesh construction helpers (all lengths in mm)
-# ---------------------------------------------------------------------------------------------
-
-
-def _voxel_surface(boxes, h: float, holes=()) -> tuple[np.ndarray, np.ndarray]:
-    """Boundary surface of a union of axis-aligned boxes minus ``holes``, on a lattice of pitch ``h``.
-
-    boxes, holes: sequences of ``(x0, x1, y0, y1, z0, z1)`` in mm, all multiples of ``h``.
-    Returns vertices (V, 3) float64 mm (lattice points, shared -> closed mesh) and faces (F, 3)
-    int64, wound counter-clockwise seen from outside.  The caller must avoid boxes that touch
-    only along an edge or at a corner (that would give a non-manifold surface).
-    """
-    allb = np.asarray(list(boxes) + list(holes), dtype=np.float64)
-    lo = allb[:, 0::2].min(axis=0)
-    hi = allb[:, 1::2].max(axis=0)
-    n = np.round((hi - lo) / h).astype(int)
-    occ = np.zeros(tuple(n + 2), dtype=bool)  # one empty cell of padding on each side
-
-    def cells(b):
-        b = np.asarray(b, dtype=np.float64)
-        i0 = np.round((b[0::2] - lo) / h).astype(int) + 1
-        i1 = np.round((b[1::2] - lo) / h).astype(int) + 1
-        return tuple(slice(a, c) for a, c in zip(i0, i1))
-
-    for b in boxes:
-        occ[cells(b)] = True
-    for b in holes:
-        occ[cells(b)] = False
-
-    shape_pts = np.array(occ.shape) + 1  # lattice points per axis
-    quads = []
-    # Unit offsets of the 4 corners of a face orthogonal to `ax`, ordered CCW seen from +ax.
-    for ax in range(3):
-        a1, a2 = (ax + 1) % 3, (ax + 2) % 3  # (a1 x a2) = +ax
-        d = occ.astype(np.int8)
-        diff = np.diff(d, axis=ax)  # -1: inside -> outside (normal +ax); +1: outside -> inside
-        for sign in (-1, 1):
-            idx = np.argwhere(diff == sign)  # cell index c (lower cell), face at lattice c+1 along ax
-            if len(idx) == 0:
-                continue
-            base = idx.copy()
-            base[:, ax] += 1
-            corners = []
-            for du, dv in ((0, 0), (1, 0), (1, 1), (0, 1)):
-                p = base.copy()
-                p[:, a1] += du
-                p[:, a2] += dv
-                corners.append(np.ravel_multi_index(p.T, shape_pts))
-            q = np.stack(corners, axis=1)
-            if sign == 1:  # normal points to -ax: reverse the winding
-                q = q[:, ::-1]
-            quads.append(q)
-    quads = np.concatenate(quads, axis=0)
-    used, inv = np.unique(quads.ravel(), return_inverse=True)
-    quads = inv.reshape(-1, 4)
-    ijk = np.stack(np.unravel_index(used, shape_pts), axis=1).astype(np.float64)
-    verts = lo + (ijk - 1.0) * h
-    faces = np.concatenate([quads[:, [0, 1, 2]], quads[:, [0, 2, 3]]], axis=0).astype(np.int64)
-    return verts, faces
-
-
-def _resample_polyline(pts: np.ndarray, h: float) -> np.ndarray:
-    """Resample a polyline (K, 2) at equal arc-length steps of at most ``h``; keeps both ends."""
-    seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
-    s = np.concatenate([[0.0], np.cumsum(seg)])
-    n = max(1, int(math.ceil(s[-1] / h - 1e-9)))
-    t = np.linspace(0.0, s[-1], n + 1)
-    return np.stack([np.interp(t, s, pts[:, 0]), np.interp(t, s, pts[:, 1])], axis=1)
-
-
-def _ring_count(r: float, h: float) -> int:
-    """Vertices of a ring of radius ``r``: a multiple of 4 (so the ring hits +-x and +-y exactly)."""
-    if r < 1e-9:
-        return 1
-    return max(8, 4 * int(math.ceil(2.0 * math.pi * r / (4.0 * h))))
-
-
-def _stitch(a: np.ndarray, b: np.ndarray) -> list[tuple[int, int, int]]:
-    """Triangulate the band between two closed rings of vertex ids (angles ascending from 0).
-
-    A ring of one id is a pole (fan).  Degenerate triangles are dropped.
-    """
-    m, n = len(a), len(b)
-    tris = []
-    i = j = 0
-    while i < m or j < n:
-        adv_a = j >= n or (i < m and (i + 1) / m <= (j + 1) / n)
-        if adv_a:
-            t = (a[i % m], a[(i + 1) % m], b[j % n])
-            i += 1
-        else:
-            t = (a[i % m], b[(j + 1) % n], b[j % n])
-            j += 1
-        if len({int(t[0]), int(t[1]), int(t[2])}) == 3:
-            tris.append(t)
-    return tris
-
-
-def _revolve(pieces, h: float):
-    """Closed surface of revolution about z from a profile made of pieces.
-
-    pieces: list of (K_i, 2) arrays of (r, z) mm, consecutive pieces sharing their joint point;
-    the profile must start and end on the axis (r = 0).  Each piece is resampled at steps <= h.
-    Returns vertices (V, 3), faces (F, 3) int64 (winding not yet checked), and per-vertex
-    ``r`` (V,), ``z`` (V,), ``phi`` (V,) angle in [0, 2 pi), ``piece`` (V,) int (a joint belongs
-    to the earlier piece).
-    """
-    prof, pid = [], []
-    for k, p in enumerate(pieces):
-        q = _resample_polyline(np.asarray(p, dtype=np.float64), h)
-        if prof:
-            q = q[1:]
-        prof.append(q)
-        pid += [k] * len(q)
-    prof = np.concatenate(prof, axis=0)
-    pid = np.asarray(pid)
-    if prof[0, 0] > 1e-9 or prof[-1, 0] > 1e-9:
-        raise ValueError("profile must start and end on the axis")
-    prof[0, 0] = prof[-1, 0] = 0.0
-    verts, rr, zz, ph, pc, rings = [], [], [], [], [], []
-    count = 0
-    for (r, z), k in zip(prof, pid):
-        nr = _ring_count(r, h)
-        phi = 2.0 * np.pi * np.arange(nr) / nr
-        verts.append(np.stack([r * np.cos(phi), r * np.sin(phi), np.full(nr, z)], axis=1))
-        rr.append(np.full(nr, r))
-        zz.append(np.full(nr, z))
-        ph.append(phi)
-        pc.append(np.full(nr, k))
-        rings.append(np.arange(count, count + nr))
-        count += nr
-    tris = []
-    for ra, rb in zip(rings[:-1], rings[1:]):
-        tris += _stitch(ra, rb)
-    return (np.concatenate(verts), np.asarray(tris, dtype=np.int64), np.concatenate(rr),
-            np.concatenate(zz), np.concatenate(ph), np.concatenate(pc))
-
-
-def _tube(path: np.ndarray, binormal: np.ndarray, t1: float, t2: float, nseg: int):
-    """Closed tube with an elliptic cross-section along a planar path, both ends capped.
-
-    path: (K, 3) centre-line points mm; binormal: (3,) unit normal of the path's plane;
-    t1: half-thickness in the path's plane, t2: half-width along ``binormal`` (mm); nseg: points
-    per cross-section.  Returns vertices (V, 3) and faces (F, 3) (winding not yet checked).
-    """
-    tang = np.gradient(path, axis=0)
-    tang /= np.linalg.norm(tang, axis=1, keepdims=True)
-    nrm = np.cross(binormal, tang)
-    nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
-    al = 2.0 * np.pi * np.arange(nseg) / nseg
-    rings = (path[:, None, :] + t1 * np.cos(al)[None, :, None] * nrm[:, None, :]
-             + t2 * np.sin(al)[None, :, None] * binormal[None, None, :])
-    K = len(path)
-    verts = np.concatenate([rings.reshape(-1, 3), path[[0, -1]]], axis=0)
-    ids = np.arange(K * nseg).reshape(K, nseg)
-    tris = []
-    for k in range(K - 1):
-        tris += _stitch(ids[k], ids[k + 1])
-    tris += _stitch(np.array([K * nseg]), ids[0])
-    tris += _stitch(ids[-1], np.array([K * nseg + 1]))
-    return verts, np.asarray(tris, dtype=np.int64)
-
-
-def _orient_outward(verts: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """Faces of one closed, consistently wound shell, flipped if needed so the volume is positive.
-
-    The builders above wind every triangle of a shell the same way by construction; only the
-    global sign is checked here (signed volume by the divergence theorem).
-    """
-    f = np.asarray(faces, dtype=np.int64)
-    tri = verts[f]
-    vol = np.einsum("ij,ij->i", tri[:, 0], np.cross(tri[:, 1], tri[:, 2])).sum() / 6.0
-    return f if vol > 0 else f[:, ::-1].copy()
-
-
-def _icosphere(subdivisions: int) -> tuple[np.ndarray, np.ndarray]:
-    """Unit icosphere: vertices (V, 3) on the unit sphere, faces (F, 3) int64, consistently wound."""
-    g = (1.0 + math.sqrt(5.0)) / 2.0
-    V = np.array([[-1, g, 0], [1, g, 0], [-1, -g, 0], [1, -g, 0], [0, -1, g], [0, 1, g],
-                  [0, -1, -g], [0, 1, -g], [g, 0, -1], [g, 0, 1], [-g, 0, -1], [-g, 0, 1]], dtype=np.float64)
-    F = np.array([[0, 11, 5], [0, 5, 1], [0, 1, 7], [0, 7, 10], [0, 10, 11], [1, 5, 9], [5, 11, 4],
-                  [11, 10, 2], [10, 7, 6], [7, 1, 8], [3, 9, 4], [3, 4, 2], [3, 2, 6], [3, 6, 8],
-                  [3, 8, 9], [4, 9, 5], [2, 4, 11], [6, 2, 10], [8, 6, 7], [9, 8, 1]], dtype=np.int64)
-    V /= np.linalg.norm(V, axis=1, keepdims=True)
-    for _ in range(subdivisions):
-        e = np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])  # (3F, 2): ab, bc, ca
-        uniq, inv = np.unique(np.sort(e, axis=1), axis=0, return_inverse=True)
-        mid = V[uniq].mean(axis=1)
-        mid /= np.linalg.norm(mid, axis=1, keepdims=True)
-        m = inv.reshape(-1) + len(V)
-        nf = len(F)
-        ab, bc, ca = m[:nf], m[nf:2 * nf], m[2 * nf:]
-        a, b, c = F[:, 0], F[:, 1], F[:, 2]
-        F = np.concatenate([np.stack([a, ab, ca], 1), np.stack([b, bc, ab], 1),
-                            np.stack([c, ca, bc], 1), np.stack([ab, bc, ca], 1)])
-        V = np.concatenate([V, mid])
-    return V, F
-
-
-def _vertex_normals(verts: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """Unit vertex normals (V, 3): area-weighted sum of the adjacent face normals."""
-    tri = verts[faces]
-    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])  # length = 2 * area
-    vn = np.zeros_like(verts)
-    for k in range(3):
-        np.add.at(vn, faces[:, k], fn)
-    ln = np.linalg.norm(vn, axis=1, keepdims=True)
-    bad = ln[:, 0] < 1e-12
-    ln[bad] = 1.0
-    vn = vn / ln
-    if bad.any():  # isolated vertex: fall back to the radial direction
-        d = verts[bad] - verts.mean(axis=0)
-        vn[bad] = d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
-    return vn
-
-
-def _finish(obj_id: int, verts: np.ndarray, faces: np.ndarray, colors: np.ndarray) -> ObjectModel:
-    """Centre the bounding box on the origin, compute normals, freeze the arrays."""
-    verts = np.asarray(verts, dtype=np.float64)
-    centre = 0.5 * (verts.min(axis=0) + verts.max(axis=0))
-    verts = verts - centre
-    faces = np.asarray(faces, dtype=np.int64)
-    normals = _vertex_normals(verts, faces)
-    colors = np.clip(np.round(np.asarray(colors, dtype=np.float64)), 0, 255).astype(np.uint8)
-    for a in (verts, faces, normals, colors):
-        a.flags.writeable = False
-    return ObjectModel(obj_id=obj_id, vertices=verts, faces=faces, vertex_normals=normals, vertex_colors=colors)
-
-
-def _hsv(h, s, v) -> np.ndarray:
-    """Vectorised HSV (all in [0, 1]) -> RGB (N, 3) float in [0, 255]."""
-    h, s, v = np.broadcast_arrays(np.asarray(h, float) % 1.0, np.asarray(s, float), np.asarray(v, float))
-    i = np.floor(h * 6.0).astype(int) % 6
-    f = h * 6.0 - np.floor(h * 6.0)
-    p, q, t = v * (1 - s), v * (1 - f * s), v * (1 - (1 - f) * s)
-    table = [(v, t, p), (q, v, p), (p, v, t), (p, q, v), (t, p, v), (v, p, q)]
-    rgb = np.zeros(h.shape + (3,))
-    for k, (r, g, b) in enumerate(table):
-        m = i == k
-        rgb[m] = np.stack([r[m], g[m], b[m]], axis=1)
-    return rgb * 255.0
-
-
-def _in_box(p: np.ndarray, b, tol: float = 1e-6) -> np.ndarray:
-    return ((p[:, 0] >= b[0] - tol) & (p[:, 0] <= b[1] + tol) & (p[:, 1] >= b[2] - tol)
-            & (p[:, 1] <= b[3] + tol) & (p[:, 2] >= b[4] - tol) & (p[:, 2] <= b[5] + tol))
-
-
-def _arc(centre, radius, a0, a1, n: int = 64) -> np.ndarray:
-    """Dense polyline (n, 2) of an arc in the (r, z) plane; angles in radians from +r towards +z."""
-    a = np.linspace(a0, a1, n)
-    return np.stack([centre[0] + radius[0] * np.cos(a), centre[1] + radius[1] * np.sin(a)], axis=1)
-
-
-# ---------------------------------------------------------------------------------------------
-# The objects
-# ---------------------------------------------------------------------------------------------
-
-
 def _drill() -> ObjectModel:
     """1: drill-like block (x forward, z up), 172 x 64 x 132 mm, asymmetric, multi-colour."""
     head = (0, 136, -24, 24, 88, 132)
@@ -320,7 +62,7 @@ def _drill() -> ObjectModel:
     handle = (40, 76, -16, 16, 28, 88)
     trigger = (76, 84, -8, 8, 64, 80)
     base = (16, 100, -32, 32, 0, 28)
-    V, F = _voxel_surface([head, rear, chuck, handle, trigger, base], _H)
+    V, F = voxel_surface([head, rear, chuck, handle, trigger, base], _H)
     x, y, z = V[:, 0], V[:, 1], V[:, 2]
     col = np.zeros((len(V), 3))
     assigned = np.zeros(len(V), dtype=bool)
@@ -332,15 +74,15 @@ def _drill() -> ObjectModel:
 
     e = 1e-6
     # Chuck: silver with two black rings.
-    inc = _in_box(V, chuck) & (x > chuck[0] + e)
+    inc = in_box(V, chuck) & (x > chuck[0] + e)
     ring = ((x >= 144 - e) & (x <= 148 + e)) | ((x >= 156 - e) & (x <= 160 + e))
     paint(inc & ring, (25, 25, 25))
     paint(inc, (185, 185, 195))
-    paint(_in_box(V, trigger) & (x > trigger[0] + e), (255, 140, 0))
-    paint(_in_box(V, rear) & (x < rear[1] - e), (30, 30, 30))
+    paint(in_box(V, trigger) & (x > trigger[0] + e), (255, 140, 0))
+    paint(in_box(V, rear) & (x < rear[1] - e), (30, 30, 30))
     # Head: red with a back-to-front gradient, a yellow logo with black bars on the left (+y)
     # side, a blue-and-white checker on the right (-y) side, vent slots on top.
-    inh = _in_box(V, head)
+    inh = in_box(V, head)
     logo = (x >= 20 - e) & (x <= 88 + e) & (z >= 100 - e) & (z <= 124 + e)
     bars = (((x >= 28 - e) & (x <= 36 + e)) | ((x >= 48 - e) & (x <= 52 + e))
             | ((x >= 68 - e) & (x <= 80 + e) & (z >= 112 - e)))
@@ -358,14 +100,14 @@ def _drill() -> ObjectModel:
     col[m] = hc[m]
     assigned |= m
     # Handle: black with grip rings on its sides, grey-green on the left, tan on the right.
-    inhd = _in_box(V, handle)
+    inhd = in_box(V, handle)
     grip = (z >= 36 - e) & (z <= 80 + e) & ((np.floor((z + e) / 8) % 2) == 1)
     paint(inhd & grip & (y > handle[3] - e), (90, 125, 90))
     paint(inhd & grip & (y < handle[2] + e), (170, 130, 80))
     paint(inhd, (35, 35, 38))
     # Battery base: dark grey; green LEDs in front, an orange label at the back, a white strip on
     # the left, a blue strip on the right, light grey bottom.
-    inb = _in_box(V, base)
+    inb = in_box(V, base)
     leds = (np.abs(y) <= 20 + e) & (z >= 12 - e) & (z <= 20 + e) & ((np.floor((y + 100 + e) / 8) % 2) == 0)
     paint(inb & (x > base[1] - e) & leds, (40, 220, 60))
     paint(inb & (x < base[0] + e) & (z >= 8 - e) & (z <= 20 + e), (255, 120, 20))
@@ -374,7 +116,7 @@ def _drill() -> ObjectModel:
     paint(inb & (z < e), (150, 150, 155))
     paint(inb, (60, 60, 70))
     paint(np.ones(len(V), dtype=bool), (128, 128, 128))  # nothing should be left, but be safe
-    return _finish(1, V, F, col)
+    return finish(1, V, F, col)
 
 
 def _can() -> ObjectModel:
@@ -387,13 +129,13 @@ def _can() -> ObjectModel:
         [(R, H2 - b), (R - b, H2)],  # 3 upper bevel
         [(R - b, H2), (0.0, H2)],  # 4 lid
     ]
-    V, F, r, z, phi, piece = _revolve(pieces, _H)
-    F = _orient_outward(V, F)
+    V, F, r, z, phi, piece = revolve(pieces, _H)
+    F = orient_outward(V, F)
     col = np.tile([190.0, 190.0, 196.0], (len(V), 1))  # silver
     e = 1e-6
     label = (piece == 2) & (np.abs(z) <= 45 + e)
     deg = np.degrees(phi)
-    col[label] = _hsv(0.08 + 0.75 * phi[label] / (2 * np.pi), 0.8, 0.85)
+    col[label] = hsv_to_rgb(0.08 + 0.75 * phi[label] / (2 * np.pi), 0.8, 0.85) * 255.0
     stripe = label & ((deg <= 15 + e) | (deg >= 345 - e))
     col[stripe] = (245, 245, 245)
     logo = label & (deg >= 60 - e) & (deg <= 120 + e) & (np.abs(z) <= 16 + e)
@@ -403,13 +145,13 @@ def _can() -> ObjectModel:
     tab = (piece == 4) & ((V[:, 0] - 15) ** 2 + V[:, 1] ** 2 <= 8.5 ** 2)
     col[tab] = (60, 60, 60)
     col[piece == 0] = (165, 165, 170)
-    return _finish(2, V, F, col)
+    return finish(2, V, F, col)
 
 
 def _box() -> ObjectModel:
     """3: box 80 x 60 x 120 mm; colours invariant under 180 deg about x, y, z (and nothing else)."""
     hx, hy, hz = 40.0, 30.0, 60.0
-    V, F = _voxel_surface([(-hx, hx, -hy, hy, -hz, hz)], _H)
+    V, F = voxel_surface([(-hx, hx, -hy, hy, -hz, hz)], _H)
     x, y, z = V[:, 0], V[:, 1], V[:, 2]
     e = 1e-6
     ax, ay, az = np.abs(x) > hx - e, np.abs(y) > hy - e, np.abs(z) > hz - e
@@ -427,7 +169,7 @@ def _box() -> ObjectModel:
     # Bands at |z| in [40, 48] on the side faces (invariant under all sign flips).
     band = (~az) & (np.abs(z) >= 40 - e) & (np.abs(z) <= 48 + e)
     col[band] = (30, 30, 30)
-    return _finish(3, V, F, col)
+    return finish(3, V, F, col)
 
 
 def _bowl() -> ObjectModel:
@@ -436,14 +178,14 @@ def _bowl() -> ObjectModel:
     rr = 2.5  # rim radius
     pieces = [
         [(0.0, zb), (30.0, zb)],  # 0 outer bottom (foot)
-        _arc((30.0, zt - rr), (40.0, zt - rr - zb), -np.pi / 2, 0.0),  # 1 outer wall
-        _arc((67.5, zt - rr), (rr, rr), 0.0, np.pi / 2),  # 2 rounded rim, outer half (apex exact)
-        _arc((67.5, zt - rr), (rr, rr), np.pi / 2, np.pi),  # 3 rounded rim, inner half
-        _arc((30.0, zt - rr), (35.0, zt - rr - (zb + 5.0)), 0.0, -np.pi / 2),  # 4 inner wall
+        arc((30.0, zt - rr), (40.0, zt - rr - zb), -np.pi / 2, 0.0),  # 1 outer wall
+        arc((67.5, zt - rr), (rr, rr), 0.0, np.pi / 2),  # 2 rounded rim, outer half (apex exact)
+        arc((67.5, zt - rr), (rr, rr), np.pi / 2, np.pi),  # 3 rounded rim, inner half
+        arc((30.0, zt - rr), (35.0, zt - rr - (zb + 5.0)), 0.0, -np.pi / 2),  # 4 inner wall
         [(30.0, zb + 5.0), (0.0, zb + 5.0)],  # 5 inner bottom
     ]
-    V, F, r, z, phi, piece = _revolve(pieces, _H)
-    F = _orient_outward(V, F)
+    V, F, r, z, phi, piece = revolve(pieces, _H)
+    F = orient_outward(V, F)
     e = 1e-6
     col = np.tile([238.0, 236.0, 228.0], (len(V), 1))  # outer: off-white
     col[(piece == 1) & (z >= 14 - e)] = (40, 70, 160)  # blue band below the rim
@@ -454,7 +196,7 @@ def _bowl() -> ObjectModel:
     col[piece == 5] = (245, 228, 190)
     col[(piece == 5) & (r >= 14 - e) & (r <= 20 + e)] = (200, 50, 40)  # red ring on the bottom
     col[piece == 0] = (170, 160, 150)  # unglazed foot
-    return _finish(4, V, F, col)
+    return finish(4, V, F, col)
 
 
 def _mug() -> ObjectModel:
@@ -468,8 +210,8 @@ def _mug() -> ObjectModel:
         [(Ri, zt), (Ri, zb + bot)],  # 4 inner wall
         [(Ri, zb + bot), (0.0, zb + bot)],  # 5 inner bottom
     ]
-    Vb, Fb, r, z, phi, piece = _revolve(pieces, _H)
-    Fb = _orient_outward(Vb, Fb)
+    Vb, Fb, r, z, phi, piece = revolve(pieces, _H)
+    Fb = orient_outward(Vb, Fb)
     e = 1e-6
     teal = np.array([30.0, 140.0, 150.0])
     cb = np.tile(teal, (len(Vb), 1))
@@ -483,12 +225,12 @@ def _mug() -> ObjectModel:
     n_path = int(math.ceil(math.pi * 0.5 * (ax_ + az_) / 3.0)) + 1
     a = np.linspace(0.0, np.pi, n_path)
     path = np.stack([x0 + ax_ * np.sin(a), np.zeros_like(a), az_ * np.cos(a)], axis=1)
-    Vh, Fh = _tube(path, np.array([0.0, 1.0, 0.0]), 5.0, 7.0, 12)
-    Fh = _orient_outward(Vh, Fh)
+    Vh, Fh = tube(path, np.array([0.0, 1.0, 0.0]), 5.0, 7.0, 12)
+    Fh = orient_outward(Vh, Fh)
     ch = np.tile(teal, (len(Vh), 1))
     V = np.concatenate([Vb, Vh])
     F = np.concatenate([Fb, Fh + len(Vb)])
-    return _finish(5, V, F, np.concatenate([cb, ch]))
+    return finish(5, V, F, np.concatenate([cb, ch]))
 
 
 def _bracket() -> ObjectModel:
@@ -496,14 +238,14 @@ def _bracket() -> ObjectModel:
     horiz = (0, 120, 0, 60, 0, 8)
     vert = (0, 8, 0, 60, 8, 80)
     holes = [(40, 52, 24, 36, 0, 8), (88, 100, 16, 28, 0, 8), (0, 8, 12, 24, 48, 60)]
-    V, F = _voxel_surface([horiz, vert], _H, holes)
+    V, F = voxel_surface([horiz, vert], _H, holes)
     col = np.tile([158.0, 163.0, 170.0], (len(V), 1))  # zinc grey, texture-less
-    return _finish(6, V, F, col)
+    return finish(6, V, F, col)
 
 
 def _bunny() -> ObjectModel:
     """7: bunny-like blob (x forward, z up) from a deformed icosphere; soft patches and spots."""
-    d, F = _icosphere(4)  # 2562 unit directions
+    d, F = icosphere(4)  # 2562 unit directions
     axes = np.array([42.0, 31.0, 32.0])
     rad = 1.0 / np.sqrt(((d / axes) ** 2).sum(axis=1))
 
@@ -520,7 +262,7 @@ def _bunny() -> ObjectModel:
            + bump((0.5, -0.45, -1.0), 5.0, 0.04)  # front-right foot
            + bump((-0.4, 0.0, -1.0), 4.0, 0.08))  # hind
     V = d * rad[:, None]
-    F = _orient_outward(V, F)
+    F = orient_outward(V, F)
     # Colours: warm brown with a gradient, cream belly, pink inner ears and nose, dark spots on
     # the back (fixed seed, local generator).
     col = np.stack([150 + 40 * d[:, 0], 100 + 25 * d[:, 2], 60 + 20 * d[:, 1]], axis=1)
@@ -536,18 +278,16 @@ def _bunny() -> ObjectModel:
     centres /= np.linalg.norm(centres, axis=1, keepdims=True)
     for c in centres:
         col[(d @ c > 0.97) & ~ears] = (70, 45, 30)
-    return _finish(7, V, F, col)
+    return finish(7, V, F, col)
 
 
 _BUILDERS = {1: _drill, 2: _can, 3: _box, 4: _bowl, 5: _mug, 6: _bracket, 7: _bunny}
 
 
-def _rot(axis, angle: float) -> np.ndarray:
-    """4x4 rotation about a coordinate axis through the origin."""
-    T = np.eye(4)
-    c, s = math.cos(angle), math.sin(angle)
-    i, j = [(1, 2), (2, 0), (0, 1)][axis]
-    T[i, i], T[i, j], T[j, i], T[j, j] = c, -s, s, c
+def _rot(axis: int, angle: float) -> np.ndarray:
+    """4x4 rotation about coordinate axis ``axis`` through the origin, rounded to 12 decimals so the exact
+    angles used here (multiples of pi) give exact 0 / +-1 entries in models_info.json."""
+    T = make_T(axis_angle_to_R(np.eye(3)[axis], angle), np.zeros(3))
     return np.round(T, 12) + 0.0  # + 0.0: no negative zeros
 
 

@@ -1,19 +1,17 @@
 """Synthetic BOP datasets (flose.synth): format, annotation consistency, sensor realism, determinism."""
 
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
 import trimesh
 
-from flose.io.bop import BopDataset
-from flose.io.files import encode_png
-from flose.synth import SynthConfig, generate_dataset
+from conftest import shared_path
 from flose.errors import FloseInputError
 from flose.geometry.render import Renderer
-
-SHARED = Path(__file__).resolve().parents[2].parent / "shared"
+from flose.io.bop import BopDataset
+from flose.io.files import encode_png
+from flose.synth import SynthConfig, builtin_objects, generate_dataset
 SPLITS = ("train_pbr", "test")
 
 
@@ -194,8 +192,6 @@ def test_targets_respect_min_visibility(synth):
 
 
 def test_symmetries_in_models_info(synth):
-    from flose.synth.objects import builtin_objects
-
     root, _ = synth
     info = json.loads((root / "models" / "models_info.json").read_text())
     ds = BopDataset(root)
@@ -230,9 +226,7 @@ def test_deterministic(synth, tmp_path):
 
 
 def test_user_models_dir_lmo(tmp_path):
-    src = SHARED / "data" / "real" / "lmo" / "models"
-    if not src.is_dir():
-        pytest.skip(f"shared LM-O models not found at {src} (tests expect ../shared beside the repo root)")
+    src = shared_path("data", "real", "lmo", "models")
     out = tmp_path / "lmo_synth"
     generate_dataset(out, models_dir=src, scenes=1, images_per_scene=1, seed=3, splits=("test",),
                      config=small_config(objects_per_image=(2, 3)), progress=False)
