@@ -23,9 +23,9 @@ class TrainConfig:
 
     batch_size: int = 8
     micro_batch: int = 8
-    # cpu preset: 2400 + 4000 steps at N = 128 take ~17-19 + ~44 min on one core of the 2-core dev machine (0.42-0.46 /
-    # 0.66 s per step in the 45-minute runs); with ``--max-minutes 45`` the clock binds first in the flow phase
-    # (README "A useful model in 45 minutes")
+    # cpu preset: more steps than a 45-minute budget allows, so with ``--max-minutes`` the clock (and the
+    # time-fitted schedule) ends the flow phase, not the step count. How they were sized:
+    # docs/training.md#why-the-cpu-presets-numbers
     steps_encoder: int = 2400
     steps_flow: int = 4000
     lr_encoder: float = 2e-3
@@ -35,14 +35,15 @@ class TrainConfig:
     schedule: str = "cosine"  # or "step" (x0.1 at 60 % and 85 %) or "constant"
     ema_decay: float = 0.999
     grad_clip: float = 1.0
-    amp: str = "auto"  # "bf16", "fp32" or "auto" (bf16 on CUDA, fp32 on CPU: this CPU has no bf16 units)
+    amp: str = "auto"  # "bf16", "fp32" or "auto" (bf16 on CUDA, fp32 on CPU, where bf16 is usually emulated and slow)
     checkpoint_minutes: float = 5.0
     log_every: int = 10
     val_every: int = 200
     val_fraction: float = 0.1
     seed: int = 0
     # with --max-minutes and both phases: the encoder's share of the minutes left after data preparation (cpu
-    # preset: 0.45, ~19 of 45 minutes, as its correspondence term keeps improving to ~2400 steps)
+    # preset: 0.45, because its correspondence term keeps improving for its 2400 steps;
+    # docs/training.md#correspondence-term-in-phase-1)
     encoder_budget_share: float = 0.45
 
 
@@ -51,7 +52,7 @@ class FloseConfig:
     """Everything that defines a model: point counts, encoders, flow model, features, training."""
 
     preset: str = "cpu"
-    n_points: int = 128  # cpu preset: what `flose demo` samples per hypothesis; a training step 2.7x cheaper than at 256 (bench_train_step.py)
+    n_points: int = 128  # cpu preset: what `flose demo` samples per hypothesis; cheaper steps (docs/training.md#a-useful-model-in-45-minutes)
     query_points: int = 8192  # dense model-surface sample per object (QuerySet)
     eps_frac: float = 0.01  # overlap label threshold, fraction of the diameter (paper: 1 %)
     min_visib_fract: float = 0.1
@@ -61,7 +62,7 @@ class FloseConfig:
     use_overlap: bool = True
     use_appearance: bool = True
     feat_dim: int = 64
-    # cpu preset: the encoder is also trained for correspondence (match_weight 1; README "Correspondence term")
+    # cpu preset: the encoder is also trained for correspondence (match_weight 1; docs/training.md#correspondence-term-in-phase-1)
     encoder: OverlapEncoderConfig = field(default_factory=lambda: OverlapEncoderConfig.preset("cpu").replace(match_weight=1.0))
     flow: DiTConfig = field(default_factory=lambda: DiTConfig.preset("cpu"))
     train: TrainConfig = field(default_factory=TrainConfig)

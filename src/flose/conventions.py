@@ -15,12 +15,12 @@ Images
     the ray of pixel ``(u, v)`` is ``K^-1 @ [u, v, 1]``. ``K`` is 3x3 (row-major when flattened).
     Images are ``(H, W)`` or ``(H, W, 3)`` numpy arrays, RGB order, ``uint8``.
 
-Flow time (used from the model issue on)
+Flow time
     Data at ``t = 0``, Gaussian noise at ``t = 1`` (Rectified Point Flow convention).
     ``X(t) = (1 - t) X(0) + t X(1)``; target velocity ``v = X(1) - X(0)``; sampling integrates
     from ``t = 1`` down to ``t = 0``: ``X <- X - dt * v_hat``.
 
-Normalisation (model issue on)
+Normalisation
     Point clouds fed to the networks are centred and divided by the object diameter; the inverse
     is applied in exactly one place (``flose.samples``).
 """

@@ -112,7 +112,7 @@ class DiTConfig:
         ``"tiny"``: width 32, 1 layer, 2 heads, for unit tests."""
         table = {
             "paper": dict(width=512, depth=6, heads=8),
-            # edm output: ~10x faster convergence than velocity in benchmarks/bench_param.py (toy, 600 steps)
+            # edm output: converges much faster than velocity (docs/training.md#output-parametrisation-velocity-vs-edm)
             "cpu": dict(width=128, depth=4, heads=4, param="edm"),
             "tiny": dict(width=32, depth=1, heads=2, time_freq_dim=32),
         }

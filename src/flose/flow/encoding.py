@@ -1,6 +1,6 @@
 """Conditioning of the flow model: positional encoder Xi, feature fusion, condition C.
 
-Paper (method, "Conditional flow matching") and ``shared/docs/METHOD.md`` sections 4-5:
+The paper, Sec. 3 ("Feature encoding" and "Conditional flow matching"):
 
 * ``F = norm(norm(O) + norm(S))`` -- per-point L2 normalisation of the overlap-aware features ``O``
   and the appearance features ``S`` (both ``F = 64`` wide), summed, normalised again;

@@ -14,8 +14,7 @@ objects and an optional support plane are composited by z-buffer. Every output i
 
 Rays go through ``K^-1 [u + o, v + o, 1]`` with ``o = pixel_offset``: 0 (default) samples integer pixel
 coordinates as pixel centres (OpenCV); 0.5 reproduces OpenGL renderers such as the BOP toolkit's.
-Measured with ``python benchmarks/bench_render.py`` (real LM-O can, idle 2-core CPU): full 640x480 depth
-65 ms, depth in the projected bounding sphere 5.5 ms, shaded full image 107 ms.
+Speed: ``python -m benchmarks.bench_render`` (docs/speed.md#other-commands).
 """
 
 from __future__ import annotations

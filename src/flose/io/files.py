@@ -64,10 +64,9 @@ def write_json(path: str | Path, obj, indent: int | None = 2) -> None:
 def encode_png(img: np.ndarray, level: int = 6) -> bytes:
     """Encode a PNG: uint8 (H, W) grey, uint8 (H, W, 3) RGB, uint16 (H, W) grey, or bool -> 0/255.
 
-    A minimal encoder (one IDAT, the "Sub" filter on every row, zlib ``level``): about twice as fast
-    as PIL's adaptive filtering at level 1 (measured on 640x480 noisy depth: 23 ms vs 42 ms at level 1 and
-    247 ms at PIL's default level 6), and ``zlib.compress`` releases the GIL, so the writer
-    threads overlap with rendering. Standard PNG: PIL reads it back bit-exactly (``I;16``, ``L``, ``RGB``).
+    A minimal encoder (one IDAT, the "Sub" filter on every row, zlib ``level``): one fixed filter instead of
+    PIL's adaptive choice per row makes it faster (docs/speed.md#other-commands), and ``zlib.compress``
+    releases the GIL, so the writer threads overlap with rendering. Standard PNG: PIL reads it back bit-exactly (``I;16``, ``L``, ``RGB``).
     """
     img = np.asarray(img)
     if img.dtype == np.bool_:

@@ -1,4 +1,4 @@
-"""One interface for every pose solver, behind two registries (pipeline step 9).
+"""One interface for every pose solver, behind two registries (the paper, Sec. 3, the last step).
 
 A method name is ``"<initialiser>"`` or ``"<initialiser>+<refiner>"``:
 

@@ -1,4 +1,4 @@
-"""Parameters, results and the model index shared by every pose solver (pipeline step 9).
+"""Parameters, results and the model index shared by every pose solver (the paper, Sec. 3, the last step).
 
 Direction and units
     Every solver estimates the rigid map **target -> model**: ``T_hat ~ R @ T + t`` where ``T`` (N,3) are the
@@ -57,8 +57,8 @@ class SolverParams:
         chunk_elements: at most this many (hypothesis, correspondence) residuals are held at once.
         device: torch device of the RANSAC (``None``: the device of torch inputs, else CPU).
         threads: torch CPU threads inside the RANSAC (set for the call, then restored; ``None`` leaves
-            torch's setting). 1 is the fastest for these small kernels and by far the most robust on a
-            loaded machine (2 OpenMP threads on 2 busy cores ran 20x slower in our measurements).
+            torch's setting). 1 is the fastest for these small kernels and by far the most robust when other
+            work shares the CPU (docs/inference.md#how-the-solver-defaults-were-picked).
 
     ICP (target points against the model points Q)
         icp_iterations: maximum iterations (paper 3000).

@@ -19,10 +19,10 @@ hypothesis' projected box (strided so that at most ``max_rays`` rays are cast):
 coordinates are pixel centres), as :func:`flose.geometry.camera.pixel_rays`.
 
 Depth cannot tell two poses apart that put the model's surface in the same place (a near-symmetric shape turned
-over): measured on the real TYO-L basket, a wrong pose scored 0.523 and the right one 0.522. The appearance can:
-:func:`appearance_agreement` compares the frozen appearance features of the observed points with those of the
-model points the pose puts them on (mean cosine; 0.374 vs 0.478 for that pair). ``PoseEstimator(select=
-"depth+appearance")`` ranks by ``depth score + APPEARANCE_WEIGHT * agreement``.
+over): both explain the observed depth equally well. The appearance can: :func:`appearance_agreement` compares the
+frozen appearance features of the observed points with those of the model points the pose puts them on (mean
+cosine). ``PoseEstimator(select="depth+appearance")`` ranks by ``depth score + APPEARANCE_WEIGHT * agreement``.
+A measured example (the real TYO-L basket): docs/results.md#appearance-check.
 """
 
 from __future__ import annotations
@@ -122,10 +122,9 @@ def depth_consistency(scene, obs: DepthObservation, R: np.ndarray, t: np.ndarray
     return DepthCheck(explained * (1.0 - violation), explained, violation, len(xs))
 
 
-#: Weight of the appearance agreement next to the depth score for ``select="depth+appearance"``. Picked on the
-#: demo's synthetic split and the real TYO-L image from the refined candidates of two 45-minute models (any weight
-#: in 0.1..1 gave the same choices there); checked on the second synthetic split and five checkpoints with
-#: ``benchmarks/bench_select_weight.py`` (0.5 best or tied on every set; README, "Appearance check").
+#: Weight of the appearance agreement next to the depth score for ``select="depth+appearance"``: the agreement
+#: breaks near-ties of the depth check without overruling a clearly better one. How 0.5 was chosen:
+#: docs/inference.md#appearance-weight.
 APPEARANCE_WEIGHT = 0.5
 
 
@@ -182,8 +181,8 @@ def turned_poses(R: np.ndarray, t: np.ndarray, centre: np.ndarray, axes: np.ndar
     through ``centre``, model frame), the model centre kept in place: three poses.
 
     These are the confusions a coarse estimate makes most often: a near-symmetric object seen from one side fits
-    its visible surface almost as well turned over (measured: on the real TYO-L basket the chosen pose of two
-    seeds was such a turn of the right one). ``x_cam = R1 x + t1`` with ``R1 = R F``, ``F = 2 a a^T - I``.
+    its visible surface almost as well turned over (docs/results.md#dense-refinement-and-turned-hypotheses).
+    ``x_cam = R1 x + t1`` with ``R1 = R F``, ``F = 2 a a^T - I``.
     """
     R = np.asarray(R, dtype=np.float64)
     t = np.asarray(t, dtype=np.float64).reshape(3)
