@@ -1,43 +1,45 @@
-"""`flose demo` end to end on the packaged checkpoint (a tiny synthetic split + the real sets when present)."""
+"""`flose demo` end to end on the packaged checkpoint: a tiny synthetic split and the bundled real LM-O image."""
 
 import json
 
+import pytest
+
 from flose.cli import main
 from flose.inference.estimator import DEFAULT_CHECKPOINT
+from flose.inference.runners import EXAMPLES_DIR
 
-from conftest import SHARED
 
-
-def test_packaged_checkpoint_is_complete():
+def test_packaged_checkpoint_and_real_example_are_installed():
     for f in ("config.json", "objects.json", "pca.safetensors", "encoder.safetensors", "flow.safetensors"):
         assert (DEFAULT_CHECKPOINT / f).is_file(), f
-    objs = json.loads((DEFAULT_CHECKPOINT / "objects.json").read_text())
-    assert len(objs["fingerprints"]) == 9  # 7 built-in objects + LM-O obj 5 + the TYO-L basket
+    for f in ("rgb.png", "depth.png", "camera.json", "mask.png", "model.ply", "object.json", "README.md"):
+        assert (EXAMPLES_DIR / "lmo_can" / f).is_file(), f
+    assert "CC BY-SA 4.0" in (EXAMPLES_DIR / "lmo_can" / "README.md").read_text()
 
 
-def test_demo_runs_end_to_end(tmp_path):
+@pytest.mark.slow
+def test_demo_poses_the_real_can_with_the_default_preset(tmp_path):
+    """The default (accurate) preset on the bundled real LM-O image: the pose is right at the BOP threshold
+    (MSSD <= 0.1 diameter), with no ../shared folder needed."""
     out = tmp_path / "demo"
-    assert main(["demo", "--out", str(out), "--scenes", "1", "--images-per-scene", "1", "--real", str(SHARED / "data" / "real"),
-                 "--threads", "1", "--steps", "2", "--hypotheses", "2", "--refine", "1"]) == 0
+    assert main(["demo", "--out", str(out), "--scenes", "1", "--images-per-scene", "1", "--threads", "1"]) == 0
     rep = json.loads((out / "demo_report.json").read_text())
-    st = rep["settings"]
-    assert (st["hypotheses"], st["select"], st["steps"], st["refine"]) == (2, "depth+appearance", 2, 1)  # the default select
-    s = rep["synthetic"]["scores"]
-    assert 0.0 <= s["bop19_average_recall"] <= 1.0
-    assert rep["synthetic"]["summary"]["estimates"] + rep["synthetic"]["summary"]["failed"] > 0
-    assert set(rep["synthetic"]["summary"]["mean_seconds_per_object"]) >= {"flow", "solver", "total"}
-    assert list((out / "overlays_synth").glob("*.png"))
-    if (SHARED / "data" / "real" / "lmo" / "test").is_dir():
-        assert "lmo" in rep and "tyol" in rep
-        assert (out / "flose_lmo-test.csv").is_file()
+    assert rep["settings"]["preset"] == "accurate"
+    real = rep["real_example"]
+    assert real["status"] == "ok" and real["mssd_over_diameter"] < 0.1, real
+    assert real["rotation_error_deg"] < 10 and real["translation_error_mm"] < 20, real
+    assert rep["synthetic"]["summary"]["estimates"] > 0
+    assert set(rep["synthetic"]["summary"]["mean_seconds_per_object"]) >= {"flow", "solver", "verify", "total"}
+    assert list((out / "overlays_synth").glob("*.png")) and (out / "lmo_can" / "overlay.png").is_file()
 
 
+@pytest.mark.slow
 def test_demo_paper_switch_runs_the_papers_inference(tmp_path):
-    """`flose demo --paper`: K = 10, one flow sample, ICP fitness, no refinement, the checkpoint's N (the default is
-    the accurate multi-hypothesis setting)."""
+    """`flose demo --paper`: K = 10, one flow sample, ICP fitness, no refinement, the checkpoint's N."""
     out = tmp_path / "demo"
-    assert main(["demo", "--paper", "--out", str(out), "--scenes", "1", "--images-per-scene", "1",
-                 "--real", str(tmp_path / "no_real"), "--threads", "1"]) == 0
-    st = json.loads((out / "demo_report.json").read_text())["settings"]
-    assert (st["steps"], st["hypotheses"], st["select"], st["refine"]) == (10, 1, "fitness", 0)
-    assert st["points"] == json.loads((DEFAULT_CHECKPOINT / "config.json").read_text())["n_points"]
+    assert main(["demo", "--paper", "--out", str(out), "--scenes", "1", "--images-per-scene", "1", "--threads", "1"]) == 0
+    rep = json.loads((out / "demo_report.json").read_text())
+    cfg = rep["settings"]["inference_config"]
+    assert (cfg["steps"], cfg["hypotheses"], cfg["select"], cfg["refine"], cfg["points"]) == (10, 1, "fitness", 0, None)
+    assert rep["settings"]["preset"] == "paper"
+    assert rep["settings"]["points"] == json.loads((DEFAULT_CHECKPOINT / "config.json").read_text())["n_points"]

@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from conftest import shared_path
+from tests.helpers.paths import shared_path
 from flose.io.bop import BopDataset, read_results_csv, write_results_csv
 from flose.io.files import read_depth
 from flose.types import Estimate

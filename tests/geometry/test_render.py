@@ -3,7 +3,7 @@ import json
 import numpy as np
 import pytest
 
-from conftest import shared_path
+from tests.helpers.paths import shared_path
 from flose.io.mesh import load_mesh
 from flose.io.files import read_mask
 from flose.geometry.camera import depth_to_points, project, sphere_bbox

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from conftest import shared_path
+from tests.helpers.paths import shared_path
 from flose.errors import FloseInputError
 from flose.geometry.render import Renderer
 from flose.io.bop import BopDataset

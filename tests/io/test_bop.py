@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from conftest import shared_path
+from tests.helpers.paths import shared_path
 from flose.io.bop import BopDataset, parse_camera, read_detections, read_results_csv, write_results_csv
 from flose.io.files import read_depth
 from flose.types import Estimate
