@@ -1,6 +1,7 @@
 """BOP 2019 scoring: matching of estimates to GT, recalls, AR_VSD / AR_MSSD / AR_MSPD / AR.
 
-Pure aggregation over plain records (no file I/O). The semantics are those of the BOP toolkit
+Pure aggregation over plain records (no file I/O). One module on purpose: it follows the toolkit's chain of
+scripts step by step, so it can be read side by side with them. The semantics are those of the BOP toolkit
 (``scripts/eval_bop19_pose.py`` -> ``eval_calc_errors.py`` -> ``eval_calc_scores.py`` ->
 ``pose_matching.match_poses_scene`` -> ``score.calc_localization_scores``), localisation mode:
 

@@ -1,5 +1,8 @@
 """BOP 2019 pose-error functions: MSSD, MSPD and VSD, equivalent to the BOP toolkit.
 
+One module on purpose, like the toolkit's ``pose_error.py``: the reference functions and their exact accelerated
+batch versions sit side by side, so each acceleration can be checked against the function it replaces.
+
 Pure numpy, float64. Poses follow :mod:`flose.conventions`: ``x_cam = R @ x_model + t``, R (3, 3),
 t (3,) in mm; K (3, 3) pixels. ``pts`` are the model vertices (V, 3) in mm (BOP uses *all*
 vertices of the evaluation model). ``(Rs, ts)`` are the symmetry transforms of

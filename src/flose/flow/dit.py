@@ -1,5 +1,8 @@
 """Psi: the flow model, a point-cloud Diffusion Transformer (DiT) in the style of Rectified Point Flow.
 
+One module on purpose: the config, the attention variants, the block and the model are one architecture whose
+parts are only meaningful together (as RPF's ``point_cloud_dit.py``), and the diagram below describes all of it.
+
 Architecture (paper "Conditional flow matching"; RPF's ``PointCloudDiT`` for the sizes)::
 
     C = [F | Xi(coords, normals, x_t, flag)]              (B, M, 64 + 210 = 274)

@@ -33,10 +33,10 @@ from flose.samples import QuerySet, TargetCloud
 
 #: Observed points (inside the mask, evenly strided) the appearance agreement averages over.
 APPEARANCE_POINTS = 1024
-#: Target points (inside the mask) of the dense refinement. How it was chosen: docs/inference.md#refinement.
+#: Target points (inside the mask) of the dense refinement. How it was chosen: docs/inference.md#refinement-points.
 REFINE_POINTS = 1024
 #: Dense refinement starts near a solution, so point-to-plane ICP converges in tens of iterations; the cap ends
-#: turned hypotheses that lead nowhere. How 50 was chosen: docs/inference.md#refinement.
+#: turned hypotheses that lead nowhere. How 50 was chosen: docs/inference.md#refinement-icp-cap.
 REFINE_ICP = {"icp_mode": "point_to_plane", "icp_iterations": 50}
 
 
