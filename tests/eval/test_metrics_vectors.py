@@ -1,4 +1,9 @@
-"""BOP 2019 metrics against the toolkit test vectors (../shared/testvectors/bop_metrics).
+"""BOP 2019 metrics against the toolkit test vectors.
+
+Every test reads the copy committed in ``tests/data/bop_metrics`` (all 80 cases of ``cases.json`` and
+``aggregate.json``; the models of objects 1-3; depth and renders of 16 cases, see ``tests/data/README.md``), so
+none of them skips. Tests that need models or images also run on the full set in
+``../shared/testvectors/bop_metrics`` when it is present.
 
 The vectors' README states the tolerances: MSSD/MSPD 1e-6, VSD from the stored renders 1e-9,
 aggregation exact.
@@ -9,8 +14,6 @@ from __future__ import annotations
 import functools
 import json
 import math
-import time
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -30,44 +33,96 @@ from flose.eval.bop19 import (
     valid_gts,
 )
 from flose.geometry.symmetry import parse_symmetries, symmetries_to_json, symmetry_transformations
+from tests.helpers.paths import SHARED, TEST_DATA
 
-VEC = Path(__file__).resolve().parents[2].parent / "shared" / "testvectors" / "bop_metrics"
-
-needs_vectors = pytest.mark.skipif(
-    not (VEC / "cases.json").is_file(),
-    reason=f"BOP metric test vectors not found at {VEC} (expected ../shared/testvectors/bop_metrics "
-    "next to the repository)",
-)
+SOURCES = {"committed": TEST_DATA / "bop_metrics", "shared": SHARED / "testvectors" / "bop_metrics"}
+# How many cases each copy can check: (with a model: MSSD/MSPD, with depth + renders: VSD).
+COUNTS = {"committed": (60, 16), "shared": (80, 80)}
 
 
 # ----------------------------------------------------------------------------------------------
 # Loading
 # ----------------------------------------------------------------------------------------------
-@functools.lru_cache(maxsize=None)
-def _cases():
-    return json.loads((VEC / "cases.json").read_text())
+class Vectors:
+    """One copy of the vectors: the committed subset or the full shared set."""
+
+    def __init__(self, name: str):
+        self.name, self.root = name, SOURCES[name]
+
+    @functools.cached_property
+    def cases(self) -> list[dict]:
+        return json.loads((self.root / "cases.json").read_text())
+
+    @functools.cached_property
+    def aggregate(self) -> dict:
+        return json.loads((self.root / "aggregate.json").read_text())
+
+    @functools.cached_property
+    def models_info(self) -> dict[int, dict]:
+        return {int(k): v for k, v in json.loads((self.root / "models_info.json").read_text()).items()}
+
+    @functools.cached_property
+    def obj_ids_with_models(self) -> list[int]:
+        return [o for o in sorted(self.models_info) if (self.root / "models" / f"obj_{o:06d}.ply").is_file()]
+
+    @functools.cached_property
+    def model_cases(self) -> list[dict]:
+        """Cases whose model is here (MSSD, MSPD); the count is pinned by COUNTS so none go missing silently."""
+        out = [c for c in self.cases if c["obj_id"] in self.obj_ids_with_models]
+        assert len(out) == COUNTS[self.name][0], (self.name, len(out))
+        return out
+
+    @functools.cached_property
+    def image_cases(self) -> list[dict]:
+        """Cases whose model, depth and both renders are here (VSD)."""
+        out = [c for c in self.model_cases
+               if all((self.root / c[k]).is_file() for k in ("depth_file", "render_gt_file", "render_est_file"))]
+        assert len(out) == COUNTS[self.name][1], (self.name, len(out))
+        return out
+
+    @functools.lru_cache(maxsize=None)
+    def pts(self, obj_id: int) -> np.ndarray:
+        trimesh = pytest.importorskip("trimesh")
+        mesh = trimesh.load(self.root / "models" / f"obj_{obj_id:06d}.ply", process=False)
+        return np.asarray(mesh.vertices, dtype=np.float64)
+
+    def depth(self, rel: str, scale: float = 0.1) -> np.ndarray:
+        """As the toolkit: float32(png) * depth_scale, float32 mm."""
+        from PIL import Image
+
+        d = np.array(Image.open(self.root / rel)).astype(np.float32)
+        d *= scale
+        return d
 
 
 @functools.lru_cache(maxsize=None)
-def _aggregate():
-    return json.loads((VEC / "aggregate.json").read_text())
+def _vectors(name: str) -> Vectors:
+    root = SOURCES[name]
+    if not (root / "cases.json").is_file():
+        if name == "committed":
+            raise FileNotFoundError(f"the committed test vectors are missing: {root}")
+        pytest.skip(f"full BOP metric test vectors not found at {root} (the committed subset was checked)")
+    return Vectors(name)
 
 
-@functools.lru_cache(maxsize=None)
-def _models_info():
-    return {int(k): v for k, v in json.loads((VEC / "models_info.json").read_text()).items()}
+@pytest.fixture(params=["committed", "shared"])
+def vec(request) -> Vectors:
+    """The committed subset (always) and the full shared set (when present)."""
+    return _vectors(request.param)
 
 
-@functools.lru_cache(maxsize=None)
-def _pts(obj_id: int) -> np.ndarray:
-    trimesh = pytest.importorskip("trimesh")
-    mesh = trimesh.load(VEC / "models" / f"obj_{obj_id:06d}.ply", process=False)
-    return np.asarray(mesh.vertices, dtype=np.float64)
+# for a test whose run on the full shared set takes over ~5 s
+SHARED_SLOW = pytest.mark.parametrize("vec", ["committed", pytest.param("shared", marks=pytest.mark.slow)], indirect=True)
+
+
+def committed() -> Vectors:
+    return _vectors("committed")
 
 
 @functools.lru_cache(maxsize=None)
 def _syms(obj_id: int):
-    return symmetry_transformations(parse_symmetries(_models_info()[obj_id]), 0.01)
+    # models_info.json is the same file in both copies
+    return symmetry_transformations(parse_symmetries(committed().models_info[obj_id]), 0.01)
 
 
 def _pose(case, which):
@@ -78,19 +133,19 @@ def _K(case):
     return np.array(case["K"], dtype=np.float64).reshape(3, 3)
 
 
-def _depth(rel: str, scale: float = 0.1) -> np.ndarray:
-    """As the toolkit: float32(png) * depth_scale, float32 mm."""
-    from PIL import Image
-
-    d = np.array(Image.open(VEC / rel)).astype(np.float32)
-    d *= scale
-    return d
+def test_committed_subset_is_a_copy_of_the_shared_vectors():
+    """The committed files are byte copies of the shared ones (when those are present)."""
+    sub = committed().root
+    full = _vectors("shared").root
+    files = [p for p in sub.rglob("*") if p.is_file()]
+    assert len(files) == 3 + 3 + 3 * 16
+    for p in files:
+        assert p.read_bytes() == (full / p.relative_to(sub)).read_bytes(), p
 
 
 # ----------------------------------------------------------------------------------------------
 # Symmetries
 # ----------------------------------------------------------------------------------------------
-@needs_vectors
 def test_symmetry_counts_and_structure():
     counts = {o: len(_syms(o)[0]) for o in (1, 2, 3, 4)}
     assert counts == {1: 1, 2: 4, 3: 630, 4: 1}
@@ -119,7 +174,7 @@ def test_symmetry_counts_and_structure():
         np.testing.assert_allclose(Rs[n + i], Rc @ Rd, atol=1e-15)
         np.testing.assert_allclose(ts[n + i], Rc @ td + tc, atol=1e-12)
     # Every transform maps the model's vertex set onto itself (within the discretisation).
-    pts = _pts(3)
+    pts = committed().pts(3)
     from scipy.spatial import cKDTree
 
     tree = cKDTree(pts)
@@ -172,32 +227,37 @@ def test_parse_symmetries_roundtrip_and_errors(tmp_path):
 # ----------------------------------------------------------------------------------------------
 # MSSD / MSPD
 # ----------------------------------------------------------------------------------------------
-@needs_vectors
-def test_mssd_mspd_all_cases():
-    cases = _cases()
-    assert len(cases) == 80
-    for c in cases:
+@SHARED_SLOW
+def test_mssd_mspd_all_cases(vec):
+    # One case at a time: all 80 in the shared set; in the committed one those of objects 1 and 2 with images and
+    # object 3's two symmetric ones (its 630 symmetries make the scalar path ~0.5 s a case). Then batched over
+    # every case with a model (60 committed, 80 shared).
+    cases = vec.model_cases
+    obj3 = [c for c in vec.image_cases if c["obj_id"] == 3]
+    one_by_one = vec.image_cases if vec.name == "shared" else [c for c in vec.image_cases if c["obj_id"] != 3] + obj3[:2]
+    assert vec.name == "shared" or [c["category"] for c in obj3[:2]] == ["sym", "sym"]
+    for c in one_by_one:
         o = c["obj_id"]
         Rs, ts = _syms(o)
         Re, te = _pose(c, "est")
         Rg, tg = _pose(c, "gt")
         K = _K(c)
         exp = c["expected"]
-        got_mssd = M.mssd(Re, te, Rg, tg, _pts(o), Rs, ts)
-        got_mspd = M.mspd(Re, te, Rg, tg, K, _pts(o), Rs, ts)
+        got_mssd = M.mssd(Re, te, Rg, tg, vec.pts(o), Rs, ts)
+        got_mspd = M.mspd(Re, te, Rg, tg, K, vec.pts(o), Rs, ts)
         assert got_mssd == pytest.approx(exp["mssd"], abs=1e-6, rel=1e-6), c["case_id"]
         assert got_mspd == pytest.approx(exp["mspd"], abs=1e-6, rel=1e-6), c["case_id"]
 
-    # Batched, one GT per estimate (all 80 cases at once, per object).
-    for o in (1, 2, 3, 4):
+    # Batched, one GT per estimate (all cases of an object at once).
+    for o in vec.obj_ids_with_models:
         cs = [c for c in cases if c["obj_id"] == o]
         Re = np.stack([_pose(c, "est")[0] for c in cs])
         te = np.stack([_pose(c, "est")[1] for c in cs])
         Rg = np.stack([_pose(c, "gt")[0] for c in cs])
         tg = np.stack([_pose(c, "gt")[1] for c in cs])
         Rs, ts = _syms(o)
-        got_mssd = M.mssd_batch(Re, te, Rg, tg, _pts(o), Rs, ts)
-        got_mspd = M.mspd_batch(Re, te, Rg, tg, _K(cs[0]), _pts(o), Rs, ts)
+        got_mssd = M.mssd_batch(Re, te, Rg, tg, vec.pts(o), Rs, ts)
+        got_mspd = M.mspd_batch(Re, te, Rg, tg, _K(cs[0]), vec.pts(o), Rs, ts)
         np.testing.assert_allclose(got_mssd, [c["expected"]["mssd"] for c in cs], atol=1e-6, rtol=1e-6)
         np.testing.assert_allclose(got_mspd, [c["expected"]["mspd"] for c in cs], atol=1e-6, rtol=1e-6)
 
@@ -214,15 +274,16 @@ def _random_estimates(Rg, tg, n, rng, max_t=80.0):
     return Re, te
 
 
-@needs_vectors
-@pytest.mark.parametrize("obj_id", [1, 2, 3, 4])
+@pytest.mark.parametrize("obj_id", [1, 2, pytest.param(3, marks=pytest.mark.slow), 4])
 def test_batch_equals_scalar(obj_id):
+    """Object 4's model is only in the full shared set."""
+    v = committed() if obj_id in committed().obj_ids_with_models else _vectors("shared")
     rng = np.random.default_rng(obj_id)
-    c = [c for c in _cases() if c["obj_id"] == obj_id][3]
+    c = [c for c in v.cases if c["obj_id"] == obj_id][3]
     Rg, tg = _pose(c, "gt")
     K = _K(c)
     Rs, ts = _syms(obj_id)
-    pts = _pts(obj_id)
+    pts = v.pts(obj_id)
     n = 12 if obj_id == 3 else 60
     Re, te = _random_estimates(Rg, tg, n, rng)
     # Include exact symmetric estimates (error ~0) and tiny perturbations.
@@ -268,15 +329,14 @@ def test_mssd_support_points_exact():
 # ----------------------------------------------------------------------------------------------
 # VSD
 # ----------------------------------------------------------------------------------------------
-@needs_vectors
-def test_vsd_from_renders_all_cases():
-    info = _models_info()
-    taus = _aggregate()["params"]["vsd_taus"]
+def test_vsd_from_renders_all_cases(vec):
+    info = vec.models_info
+    taus = vec.aggregate["params"]["vsd_taus"]
     assert taus == VSD_TAUS
-    for c in _cases():
-        d_test = _depth(c["depth_file"], c["depth_scale"])
-        d_gt = _depth(c["render_gt_file"])
-        d_est = _depth(c["render_est_file"])
+    for c in vec.image_cases:
+        d_test = vec.depth(c["depth_file"], c["depth_scale"])
+        d_gt = vec.depth(c["render_gt_file"])
+        d_est = vec.depth(c["render_est_file"])
         diameter = info[c["obj_id"]]["diameter"]
         got = M.vsd_from_depths(d_est, d_gt, d_test, _K(c), VSD_DELTA_MM, taus, diameter)
         np.testing.assert_allclose(got, c["expected"]["vsd_from_renders"], rtol=0, atol=1e-9, err_msg=c["case_id"])
@@ -293,14 +353,13 @@ def test_vsd_from_renders_all_cases():
             np.testing.assert_allclose(got_c, got, rtol=0, atol=1e-12, err_msg=c["case_id"])
 
 
-@needs_vectors
-def test_vsd_with_render_callback():
+def test_vsd_with_render_callback(vec):
     """vsd() with the stored renders as the 'renderer', full-size and cropped returns."""
-    info = _models_info()
-    for c in _cases()[::3]:
-        d_test = _depth(c["depth_file"], c["depth_scale"])
-        d_gt = _depth(c["render_gt_file"])
-        d_est = _depth(c["render_est_file"])
+    info = vec.models_info
+    for c in vec.image_cases[:: 3 if vec.name == "shared" else 1]:
+        d_test = vec.depth(c["depth_file"], c["depth_scale"])
+        d_gt = vec.depth(c["render_gt_file"])
+        d_est = vec.depth(c["render_est_file"])
         Re, te = _pose(c, "est")
         Rg, tg = _pose(c, "gt")
 
@@ -376,10 +435,9 @@ def test_projected_sphere_roi_contains_projection():
 # ----------------------------------------------------------------------------------------------
 # Shortcuts
 # ----------------------------------------------------------------------------------------------
-@needs_vectors
 def test_shortcuts_match_expected():
-    info = _models_info()
-    for c in _cases():
+    info = committed().models_info
+    for c in committed().cases:
         d = info[c["obj_id"]]["diameter"]
         _, te = _pose(c, "est")
         _, tg = _pose(c, "gt")
@@ -390,10 +448,9 @@ def test_shortcuts_match_expected():
     assert not M.spheres_overlap(10, [0, 0, 0], [0, 0, 10])
 
 
-@needs_vectors
-def test_calc_pose_errors_applies_shortcuts():
-    info = _models_info()
-    cases = _cases()
+def test_calc_pose_errors_applies_shortcuts(vec):
+    info = vec.models_info
+    cases = vec.image_cases
     far = [c for c in cases if not c["expected"]["spheres_overlap"]]
     noproj = [c for c in cases if not c["expected"]["sphere_projections_overlap"]]
     assert far and noproj
@@ -402,16 +459,16 @@ def test_calc_pose_errors_applies_shortcuts():
         Rs, ts = _syms(o)
         Re, te = _pose(c, "est")
         Rg, tg = _pose(c, "gt")
-        d_test = _depth(c["depth_file"], c["depth_scale"])
-        d_gt = _depth(c["render_gt_file"])
-        d_est = _depth(c["render_est_file"])
+        d_test = vec.depth(c["depth_file"], c["depth_scale"])
+        d_gt = vec.depth(c["render_gt_file"])
+        d_est = vec.depth(c["render_est_file"])
         calls = []
 
         def render(R, t):
             calls.append(1)
             return d_est if np.array_equal(t, te) and np.array_equal(R, Re) else d_gt
 
-        pe = calc_pose_errors(Re, te, Rg, tg, pts=_pts(o), Rs=Rs, ts=ts, K=_K(c),
+        pe = calc_pose_errors(Re, te, Rg, tg, pts=vec.pts(o), Rs=Rs, ts=ts, K=_K(c),
                               diameter=info[o]["diameter"], depth_test=d_test, render_depth=render)
         exp = c["expected"]
         if exp["spheres_overlap"]:
@@ -430,7 +487,7 @@ def test_calc_pose_errors_applies_shortcuts():
     Re, te = _pose(c, "est")
     Rg, tg = _pose(c, "gt")
     out = calc_pose_errors_batch(np.stack([Re, Re]), np.stack([te, te + [500.0, 0, 0]]), Rg, tg,
-                                 pts=_pts(c["obj_id"]), Rs=Rs, ts=ts, K=_K(c), diameter=info[c["obj_id"]]["diameter"])
+                                 pts=vec.pts(c["obj_id"]), Rs=Rs, ts=ts, K=_K(c), diameter=info[c["obj_id"]]["diameter"])
     assert out[0].vsd is None and out[1].mssd == math.inf and out[1].mspd > 100
 
 
@@ -439,7 +496,7 @@ def test_calc_pose_errors_applies_shortcuts():
 # ----------------------------------------------------------------------------------------------
 def _records_from_cases(shortcuts: bool):
     targets, gts, ests = [], [], []
-    for c in _cases():
+    for c in committed().cases:
         targets.append(Target(c["scene_id"], c["im_id"], c["obj_id"], 1))
         gts.append(GTRecord(c["scene_id"], c["im_id"], 0, c["obj_id"], c["info"]["gt_visib_fract"]))
         e = c["expected"]
@@ -449,11 +506,11 @@ def _records_from_cases(shortcuts: bool):
     return targets, gts, ests
 
 
-@needs_vectors
 @pytest.mark.parametrize("shortcuts", [False, True])
 def test_aggregation_reproduces_aggregate_json(shortcuts):
-    agg = _aggregate()
-    info = _models_info()
+    """All 80 cases' official errors are committed, so the official recalls and AR are checked exactly."""
+    agg = committed().aggregate
+    info = committed().models_info
     targets, gts, ests = _records_from_cases(shortcuts)
     s = compute_scores(targets, gts, ests, {o: v["diameter"] for o, v in info.items()}, 640)
     assert s["recall_vsd"] == agg["recall_vsd"]
@@ -467,18 +524,17 @@ def test_aggregation_reproduces_aggregate_json(shortcuts):
     assert s["num_targets"] == agg["num_targets"] == 80
     assert s["num_estimates"] == 80
 
-    # Same with the dataset-level expected file.
-    exp = json.loads((VEC.parent / "bop_metrics_dataset" / "expected_scores.json").read_text()) \
-        if (VEC.parent / "bop_metrics_dataset" / "expected_scores.json").is_file() else None
-    if exp is not None:
+    # Same with the dataset-level expected file (only in the full shared set).
+    exp_file = SOURCES["shared"].parent / "bop_metrics_dataset" / "expected_scores.json"
+    if exp_file.is_file():
+        exp = json.loads(exp_file.read_text())
         for k in ("bop19_average_recall", "bop19_average_recall_vsd", "bop19_average_recall_mssd",
                   "bop19_average_recall_mspd", "per_object", "num_targets"):
             assert s[k] == exp[k]
 
 
-@needs_vectors
 def test_aggregation_image_width_scaling():
-    info = _models_info()
+    info = committed().models_info
     targets, gts, ests = _records_from_cases(False)
     base = compute_scores(targets, gts, ests, {o: v["diameter"] for o, v in info.items()}, 640)
     # Width 1280: MSPD scaled by 0.5, so recalls can only grow.
@@ -559,37 +615,3 @@ def test_matching_multi_instance_and_validity():
     # No estimates at all -> zero recall, targets still counted.
     s3 = compute_scores(targets, gts, [], diam)
     assert s3["bop19_average_recall"] == 0.0 and s3["num_targets"] == 2
-
-
-# ----------------------------------------------------------------------------------------------
-# Speed (printed, not asserted)
-# ----------------------------------------------------------------------------------------------
-@needs_vectors
-def test_speed_report():
-    c = [c for c in _cases() if c["obj_id"] == 3][0]
-    Rg, tg = _pose(c, "gt")
-    K = _K(c)
-    Rs, ts = _syms(3)
-    pts = _pts(3)
-    Re, te = _random_estimates(Rg, tg, 1000, np.random.default_rng(0), max_t=60.0)
-    t0 = time.perf_counter()
-    M.mssd_batch(Re, te, Rg, tg, pts, Rs, ts)
-    t1 = time.perf_counter()
-    M.mspd_batch(Re, te, Rg, tg, K, pts, Rs, ts)
-    t2 = time.perf_counter()
-    d_test = _depth(c["depth_file"], c["depth_scale"])
-    d_gt = _depth(c["render_gt_file"])
-    d_est = _depth(c["render_est_file"])
-    ys, xs = np.nonzero((d_gt > 0) | (d_est > 0))
-    crop = (slice(ys.min(), ys.max() + 1), slice(xs.min(), xs.max() + 1))
-    n_vsd = 200
-    t3 = time.perf_counter()
-    for _ in range(n_vsd):
-        M.vsd_from_depths(d_est[crop], d_gt[crop], d_test[crop], K, 15.0, VSD_TAUS, 100.0,
-                          offset=(xs.min(), ys.min()))
-    t4 = time.perf_counter()
-    print(
-        f"\n[speed] obj 3 ({len(Rs)} symmetries, {len(pts)} vertices), 1000 estimates: "
-        f"mssd_batch {t1 - t0:.3f} s, mspd_batch {t2 - t1:.3f} s; "
-        f"vsd_from_depths on a {d_gt[crop].shape} ROI: {(t4 - t3) / n_vsd * 1e3:.2f} ms/estimate"
-    )

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import time
 
 import pytest
 import torch
@@ -207,6 +206,7 @@ def test_flowdit_shapes_cache_and_literal_path_agree():
 
 
 def test_flowdit_unequal_parts():
+    """Smoke test: unequal part sizes run and give finite velocities of the right shape."""
     model = _randomize_zero_inits(FlowDiT(DiTConfig.preset("tiny"))).eval()
     feats, coords, normals, x_t, t = _inputs(2, 10)
     v = model(x_t, t, model.prepare(feats, coords, normals, n_query=7))
@@ -250,10 +250,8 @@ def test_parameter_counts():
         paper = FlowDiT(DiTConfig.preset("paper"))
         cpu = FlowDiT(DiTConfig.preset("cpu"))
     n_paper, n_cpu = count_parameters(paper), count_parameters(cpu)
-    print(f"\nFlowDiT parameters: paper {n_paper:,}  cpu {n_cpu:,}")
-    # RPF's PointCloudDiT is ~43.1M; ours adds adaLN-Zero gates + adaLN on the FF and a final adaLN
-    # (see flose.flow.dit): 47,132,160 exactly.
-    assert 44e6 < n_paper < 50e6
+    # Pinned exactly, so that any change to the paper architecture is noticed: RPF's PointCloudDiT is ~43.1M;
+    # ours adds adaLN-Zero gates + adaLN on the FF and a final adaLN (see flose.flow.dit).
     assert n_paper == 47_132_160
     assert 1.5e6 < n_cpu < 2.5e6
     assert paper.config.hidden == (512, 256)
@@ -406,6 +404,7 @@ def test_euler_with_model_runs_no_grad():
 # --------------------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_overfit_one_fixed_batch_cpu_preset():
     """One fixed batch -- data, conditioning, times and noise all fixed -- must be fitted: the CFM loss
     drops >= 10x within about a minute of CPU time (the classic "overfit one batch" check of the whole
@@ -438,8 +437,8 @@ def test_overfit_one_fixed_batch_cpu_preset():
     try:
         with torch.no_grad():
             l0 = loss_now()[0].item()
-        start, steps, best = time.perf_counter(), 0, l0
-        while steps < 400 and time.perf_counter() - start < 80:
+        steps, best = 0, l0
+        while steps < 400:  # a step budget, not a time budget: the same steps on any machine
             loss, _ = loss_now()
             opt.zero_grad(set_to_none=True)
             loss.backward()
@@ -450,9 +449,7 @@ def test_overfit_one_fixed_batch_cpu_preset():
                 break
         with torch.no_grad():
             l1 = loss_now()[0].item()
-        secs = time.perf_counter() - start
     finally:
         torch.set_num_threads(threads)
-    print(f"\noverfit: loss {l0:.4f} -> {l1:.6f} (x{l0 / l1:.0f}) in {steps} steps, {secs:.1f} s")
     assert l0 > 0.1
-    assert l0 / l1 >= 10, (l0, l1, steps, secs)
+    assert l0 / l1 >= 10, (l0, l1, steps)

@@ -97,7 +97,7 @@ def test_early_stop_at_confidence(objects):
     assert 0 < r.scored < r.iterations  # the sample check skips inconsistent triplets
 
 
-@pytest.mark.parametrize("mode", ["point_to_point", "point_to_plane"])
+@pytest.mark.parametrize("mode", [pytest.param("point_to_point", marks=pytest.mark.slow), "point_to_plane"])
 def test_icp_converges_from_perturbation_on_partial_view(objects, mode):
     # point-to-point stops on a plateau of the sampled model (flat faces, ~2.7 mm sample spacing), a little
     # farther from the truth than point-to-plane

@@ -9,7 +9,6 @@ from __future__ import annotations
 import json
 import math
 import random
-import time
 
 import numpy as np
 import pytest
@@ -406,20 +405,20 @@ def test_save_ply_overwrites_atomically(tmp_path):
 # --------------------------------------------------------------------------------------------- determinism, cache
 
 
-def test_deterministic_fast_and_cache_safe():
+def test_deterministic_built_once_and_cache_safe():
     np_state = np.random.get_state()[1].copy()
     py_state = random.getstate()
     objmod._cached.cache_clear()
-    t0 = time.perf_counter()
     a = builtin_objects()
-    elapsed = time.perf_counter() - t0
-    assert elapsed < 2.0, elapsed
+    assert objmod._cached.cache_info().misses == 1
     assert np.array_equal(np.random.get_state()[1], np_state) and random.getstate() == py_state
     # Callers get copies: vandalising them changes nothing for the next caller.
     a[0][0].vertices[:] = 0.0
     a[0][0].vertex_colors[:] = 0
     a[2][1].discrete[:] = 0.0
     b = builtin_objects()
+    # built once: the second call is served from the cache (a copy of it)
+    assert objmod._cached.cache_info().misses == 1 and objmod._cached.cache_info().hits >= 1
     for (m1, s1), (m2, s2) in zip(OBJS, b):
         assert np.array_equal(m1.vertices, m2.vertices)
         assert np.array_equal(m1.faces, m2.faces)
