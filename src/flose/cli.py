@@ -79,11 +79,13 @@ def synth(
     width: int = typer.Option(640, "--width"),
     height: int = typer.Option(480, "--height"),
     overwrite: bool = typer.Option(False, "--overwrite", help="replace existing split folders"),
+    resume: bool = typer.Option(False, "--resume", help="continue an interrupted run with the same settings"),
 ):
     """Write a complete synthetic BOP dataset (train_pbr-like and test splits)."""
     cfg = SynthConfig(width=width, height=height)
     stats = generate_dataset(out, models_dir=models, scenes=scenes, images_per_scene=images_per_scene, seed=seed,
-                             splits=tuple(s for s in splits.split(",") if s), config=cfg, overwrite=overwrite)
+                             splits=tuple(s for s in splits.split(",") if s), config=cfg, overwrite=overwrite,
+                             resume=resume, progress=not _QUIET["on"])
     c = _console()
     for split, s in stats.get("splits", {}).items():
         c.print(f"{split}: {s['images']} images in {s['seconds']:.1f} s ({s['images_per_second']:.2f} images/s)")

@@ -32,8 +32,8 @@ from flose.synth.compose import ImageMaker
 from flose.synth.config import SynthConfig
 from flose.synth.objects import builtin_objects
 from flose.synth.scene import Asset, make_scene
-from flose.synth.writer import (Writer, bop19_targets, prepare_output, write_camera, write_image,
-                                write_scene_annotations, write_synth_config)
+from flose.synth.writer import (Writer, bop19_targets, check_resumable, finished_scene, prepare_output, write_camera,
+                                write_image, write_scene_annotations, write_synth_config)
 from flose.types import ObjectModel, Symmetries
 
 __all__ = ["SynthConfig", "generate_dataset"]
@@ -117,6 +117,7 @@ def generate_dataset(
     config: SynthConfig | None = None,
     progress: bool = True,
     overwrite: bool = False,
+    resume: bool = False,
 ) -> dict:
     """Write a synthetic BOP dataset to ``out_dir`` and return timing statistics.
 
@@ -129,6 +130,9 @@ def generate_dataset(
         ``visib_fract >= config.min_visib_fract``.
     overwrite: a split folder that exists and is not empty is an error (old scenes would mix
         with the new ones); with overwrite=True it is deleted first.
+    resume: continue an interrupted run into the same folder with the same settings (``synth_config.json`` must
+        match): finished scenes are kept, the others are generated; the result is the same files as an
+        uninterrupted run.
 
     Returns ``{"out_dir", "images", "seconds", "images_per_second", "setup_seconds",
     "splits": {split: {"scenes", "images", "instances", "seconds", "images_per_second"}}}``
@@ -143,7 +147,11 @@ def generate_dataset(
     splits = _check_request(scenes, images_per_scene, splits)
     scenes, images_per_scene = int(scenes), int(images_per_scene)
     out = Path(out_dir)
-    prepare_output(out, splits, overwrite)
+    if resume and overwrite:
+        raise FloseInputError(out, "resume and overwrite both given", "pass one of them")
+    if resume:
+        check_resumable(out, cfg, "builtin" if models_dir is None else str(models_dir), scenes, images_per_scene, splits)
+    prepare_output(out, splits, overwrite, resume)
     t_start = time.perf_counter()
     out_models = out / "models"
     models = _builtin_models(out_models) if models_dir is None else _user_models(Path(models_dir), out_models)
@@ -166,6 +174,16 @@ def generate_dataset(
             t0 = time.perf_counter()
             n_inst = 0
             for scene_id in range(scenes):
+                done = finished_scene(out / split / f"{scene_id:06d}", images_per_scene) if resume else None
+                if done is not None:  # kept from the interrupted run: only its targets are collected again
+                    gts, infos = done
+                    for im_id in range(images_per_scene):
+                        n_inst += len(gts[str(im_id)])
+                        if split == "test":
+                            targets += bop19_targets(scene_id, im_id, gts[str(im_id)], infos[str(im_id)], cfg.min_visib_fract)
+                    if bar is not None:
+                        bar.update(images_per_scene)
+                    continue
                 n_inst += _write_scene(out, split, scene_id, images_per_scene, cfg, assets, renderer, maker, writer,
                                        targets, bar)
             dt = time.perf_counter() - t0

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import io
+import json
 import shutil
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -28,7 +29,7 @@ from flose.io.files import atomic_write_bytes, encode_png, write_json
 from flose.synth.config import SynthConfig
 from flose.types import Camera
 
-__all__ = ["Writer", "bop19_targets", "prepare_output", "write_camera", "write_image", "write_scene_annotations",
+__all__ = ["Writer", "bop19_targets", "check_resumable", "finished_scene", "prepare_output", "write_camera", "write_image", "write_scene_annotations",
            "write_synth_config"]
 
 
@@ -51,11 +52,12 @@ class Writer:
             self.pending.pop(0).result()
 
     def png(self, path: Path, img: np.ndarray) -> None:
-        self.pending.append(self.pool.submit(lambda: atomic_write_bytes(path, encode_png(img, 1))))
+        # no fsync for images: a crash can only lose a scene without annotations, which a resumed run redoes
+        self.pending.append(self.pool.submit(lambda: atomic_write_bytes(path, encode_png(img, 1), fsync=False)))
         self._done(self.max_pending)
 
     def jpg(self, path: Path, img: np.ndarray, quality: int) -> None:
-        self.pending.append(self.pool.submit(lambda: atomic_write_bytes(path, _jpg_bytes(img, quality))))
+        self.pending.append(self.pool.submit(lambda: atomic_write_bytes(path, _jpg_bytes(img, quality), fsync=False)))
         self._done(self.max_pending)
 
     def wait(self) -> None:
@@ -68,12 +70,12 @@ class Writer:
             self.pool.shutdown(wait=True, cancel_futures=True)
 
 
-def prepare_output(out: Path, splits: list[str], overwrite: bool) -> None:
+def prepare_output(out: Path, splits: list[str], overwrite: bool, resume: bool = False) -> None:
     """Create ``out``; a split folder that exists and is not empty is an error (old scenes would mix with the
-    new ones) unless ``overwrite``, which deletes it first."""
+    new ones) unless ``overwrite``, which deletes it first, or ``resume`` (kept: finished scenes are skipped)."""
     if out.exists() and not out.is_dir():
         raise FloseInputError(out, "output path is a file", "pass a folder for the dataset")
-    for split in splits:
+    for split in splits if not resume else []:
         sd = out / split
         if sd.exists() and (not sd.is_dir() or any(sd.iterdir())):
             if not overwrite:
@@ -93,15 +95,35 @@ def write_camera(out: Path, cfg: SynthConfig) -> None:
                                      "fy": cam.fy, "height": cam.height, "width": cam.width})
 
 
+def _synth_config(cfg: SynthConfig, models: str, scenes: int, images_per_scene: int, splits: list[str]) -> dict:
+    cfg_json = dataclasses.asdict(cfg)
+    cfg_json["K"] = cfg.intrinsics().tolist()
+    return {"generator": "flose.synth", "config": cfg_json, "models": models, "scenes": int(scenes),
+            "images_per_scene": int(images_per_scene), "splits": list(splits)}
+
+
 def write_synth_config(out: Path, cfg: SynthConfig, models: str, scenes: int, images_per_scene: int,
                        splits: list[str]) -> None:
     """``synth_config.json``: everything needed to generate the same dataset again (``models``: "builtin" or the
     models folder as given)."""
-    cfg_json = dataclasses.asdict(cfg)
-    cfg_json["K"] = cfg.intrinsics().tolist()
-    write_json(out / "synth_config.json", {"generator": "flose.synth", "config": cfg_json, "models": models,
-                                           "scenes": int(scenes), "images_per_scene": int(images_per_scene),
-                                           "splits": splits})
+    write_json(out / "synth_config.json", _synth_config(cfg, models, scenes, images_per_scene, splits))
+
+
+def check_resumable(out: Path, cfg: SynthConfig, models: str, scenes: int, images_per_scene: int,
+                    splits: list[str]) -> None:
+    """A resumed run must have the settings of the run it continues (else its scenes would mix with other ones)."""
+    p = out / "synth_config.json"
+    if not p.is_file():
+        return  # nothing was written yet: a fresh run
+    try:
+        old = json.loads(p.read_text())
+    except json.JSONDecodeError:
+        raise FloseInputError(p, "unreadable settings of the interrupted run", "start over with --overwrite") from None
+    new = json.loads(json.dumps(_synth_config(cfg, models, scenes, images_per_scene, splits)))
+    if old != new:
+        diff = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
+        raise FloseInputError(p, f"the interrupted run had other settings ({', '.join(diff)} differ)",
+                              "resume with the same command, or start over with --overwrite")
 
 
 def write_image(writer: Writer, scene_dir: Path, im_id: int, rgb: np.ndarray, depth: np.ndarray, masks: list,
@@ -120,10 +142,25 @@ def write_image(writer: Writer, scene_dir: Path, im_id: int, rgb: np.ndarray, de
 
 
 def write_scene_annotations(scene_dir: Path, cams: dict, gts: dict, infos: dict) -> None:
-    """A scene's ``scene_camera.json``, ``scene_gt.json`` and ``scene_gt_info.json`` (keys: image ids)."""
+    """A scene's ``scene_camera.json``, ``scene_gt.json`` and ``scene_gt_info.json`` (keys: image ids); the last one
+    written marks the scene finished (:func:`finished_scene`)."""
     write_json(scene_dir / "scene_camera.json", cams)
     write_json(scene_dir / "scene_gt.json", gts)
     write_json(scene_dir / "scene_gt_info.json", infos)
+
+
+def finished_scene(scene_dir: Path, images_per_scene: int) -> tuple[dict, dict] | None:
+    """(gts, infos) of a scene a previous run finished (all three annotation files, every image id), else None."""
+    files = [scene_dir / n for n in ("scene_camera.json", "scene_gt.json", "scene_gt_info.json")]
+    if not all(f.is_file() for f in files):
+        return None
+    try:
+        gts, infos = (json.loads(f.read_text()) for f in files[1:])
+    except json.JSONDecodeError:
+        return None
+    if set(gts) != {str(i) for i in range(images_per_scene)} or set(infos) != set(gts):
+        return None
+    return gts, infos
 
 
 def bop19_targets(scene_id: int, im_id: int, gts: list, infos: list, min_visib_fract: float) -> list[dict]:

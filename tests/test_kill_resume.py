@@ -1,0 +1,83 @@
+"""SIGKILL in the middle of `flose synth` and `flose predict`, then the same command again: the result equals an
+uninterrupted run's (no half-written file survives, nothing is lost or done twice with other settings)."""
+
+import csv
+import hashlib
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+FLOSE = [sys.executable, "-m", "flose.cli"]
+ENV = {**os.environ, "OMP_NUM_THREADS": "1"}
+
+
+def _files(root: Path) -> dict:
+    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def _kill_when(cmd: list, ready, timeout: float = 240.0) -> None:
+    """Start ``cmd``, SIGKILL it as soon as ``ready()`` is true; fail if it finishes first."""
+    proc = subprocess.Popen(cmd, env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    t0 = time.time()
+    try:
+        while not ready():
+            if proc.poll() is not None:
+                pytest.fail(f"{cmd[3]} finished before it could be interrupted (make the job longer)")
+            if time.time() - t0 > timeout:
+                pytest.fail(f"{cmd[3]} never reached the point to interrupt")
+            time.sleep(0.05)
+        proc.send_signal(signal.SIGKILL)
+    finally:
+        proc.wait()
+    assert proc.returncode == -signal.SIGKILL
+
+
+SYNTH = ["synth", "--scenes", "3", "--images-per-scene", "2", "--seed", "5", "--splits", "test",
+         "--width", "160", "--height", "120", "-q"]
+
+
+@pytest.mark.slow
+def test_synth_killed_then_resumed_equals_an_uninterrupted_run(tmp_path):
+    full, part = tmp_path / "full", tmp_path / "part"
+    subprocess.run(FLOSE + ["-q"] + SYNTH[:-1] + ["--out", str(full)], env=ENV, check=True)
+    _kill_when(FLOSE + ["-q"] + SYNTH[:-1] + ["--out", str(part)],
+               lambda: (part / "test" / "000000" / "scene_gt_info.json").is_file())
+    assert not (part / "test" / "000002" / "scene_gt_info.json").is_file()  # really interrupted
+    r = subprocess.run(FLOSE + ["-q"] + SYNTH[:-1] + ["--out", str(part)], env=ENV, capture_output=True, text=True)
+    assert r.returncode == 2 and "--resume" in r.stderr  # a plain rerun does not mix old and new scenes
+    subprocess.run(FLOSE + ["-q"] + SYNTH[:-1] + ["--out", str(part), "--resume"], env=ENV, check=True)
+    a, b = _files(full), _files(part)
+    a.pop("synth_config.json"), b.pop("synth_config.json")  # holds nothing run-specific, but compared below
+    assert a == b
+    r = subprocess.run(FLOSE + ["-q", "synth", "--scenes", "4", "--images-per-scene", "2", "--seed", "5", "--splits", "test",
+                                "--width", "160", "--height", "120", "--out", str(part), "--resume"],
+                       env=ENV, capture_output=True, text=True)
+    assert r.returncode == 2 and "other settings" in r.stderr and "Traceback" not in r.stderr
+
+
+def _rows(p: Path) -> list:
+    return [row[:6] for row in list(csv.reader(open(p)))[1:]]  # every column but the time
+
+
+@pytest.mark.slow
+def test_predict_killed_then_resumed_equals_an_uninterrupted_run(tmp_path):
+    data = tmp_path / "data"
+    subprocess.run(FLOSE + ["-q", "synth", "--scenes", "1", "--images-per-scene", "4", "--seed", "1000", "--splits", "test",
+                            "--width", "320", "--height", "240", "--out", str(data)], env=ENV, check=True)
+    args = ["-q", "predict", "--dataset", str(data), "--preset", "paper", "--steps", "1", "--threads", "1"]
+    subprocess.run(FLOSE + args + ["--out", str(tmp_path / "full.csv")], env=ENV, check=False)
+    out = tmp_path / "part.csv"
+    journal = tmp_path / "part.csv.partial.jsonl"
+    _kill_when(FLOSE + args + ["--out", str(out)],
+               lambda: journal.is_file() and len(journal.read_text().splitlines()) >= 2)
+    assert not out.exists() and journal.is_file()
+    r = subprocess.run(FLOSE + args + ["--out", str(out)], env=ENV, capture_output=True, text=True)
+    assert r.returncode in (0, 5), r.stderr
+    assert _rows(out) == _rows(tmp_path / "full.csv") and len(_rows(out)) > 0
+    assert not journal.exists()
