@@ -80,7 +80,8 @@ def prepare_output(out: Path, splits: list[str], overwrite: bool, resume: bool =
         if sd.exists() and (not sd.is_dir() or any(sd.iterdir())):
             if not overwrite:
                 raise FloseInputError(sd, "split folder exists and is not empty",
-                                      "choose a new output folder, delete it, or pass overwrite=True (--overwrite)")
+                                      "pass --resume to continue an interrupted run, --overwrite to replace it, or "
+                                      "choose a new output folder")
             if sd.is_dir():
                 shutil.rmtree(sd)
             else:
