@@ -26,7 +26,8 @@ from flose.geometry.render import Renderer
 from flose.inference.config import PRESETS as INFERENCE_PRESETS
 from flose.inference.config import InferenceConfig
 from flose.inference.estimator import PoseEstimator
-from flose.inference.runners import load_example, predict_dataset, predict_example
+from flose.inference.runners import (load_example, merge_results, parse_shard, predict_dataset, predict_example,
+                                     shard_csv_path, shard_from_env)
 from flose.io.bop import BopDataset, read_results_csv
 from flose.io.check import check_dataset
 from flose.io.files import check_writable, write_json, write_png
@@ -298,7 +299,10 @@ def predict(
     solver: Optional[str] = typer.Option(None, "--solver", help="svd | svd+icp | ransac | ransac+icp | fpfh+icp | ..."),
     seed: Optional[int] = typer.Option(None, "--seed"),
     threads: Optional[int] = typer.Option(None, "--threads", help="torch CPU threads"),
-    device: Optional[str] = typer.Option(None, "--device", help="cpu | cuda | cuda:N"),
+    device: Optional[str] = typer.Option(None, "--device", help="cpu | cuda | cuda:N (under torchrun cuda means cuda:LOCAL_RANK)"),
+    precision: Optional[str] = typer.Option(None, "--precision", help="fp32 | bf16 (autocast around the networks)"),
+    shard: Optional[str] = typer.Option(None, "--shard", help="I/N: only images whose index mod N is I; writes FILE.shard-I-of-N.csv "
+                                        "(under torchrun: RANK/WORLD_SIZE); join them with `flose merge-results`"),
     masks: str = typer.Option("gt", "--masks", help="gt (mask_visib) | detections"),
     detections: Optional[Path] = typer.Option(None, "--detections", help="BOP detections JSON (COCO RLE masks)"),
     targets: str = typer.Option("test_targets_bop19.json", "--targets"),
@@ -311,8 +315,13 @@ def predict(
     """Estimate poses: a BOP split -> results CSV (`flose evaluate` scores it), or one example folder -> pose.json."""
     if (dataset is None) == (input_dir is None):
         raise FloseInputError(None, "pass exactly one of --dataset and --input", "--dataset DIR --out FILE.csv, or --input DIR --out OUT_DIR")
+    sh = parse_shard(shard) if shard is not None else (shard_from_env() if dataset is not None else None)
+    if shard is not None and input_dir is not None:
+        raise FloseInputError(None, "--shard splits a --dataset run", "drop --shard with --input")
+    if device == "cuda" and int(os.environ.get("WORLD_SIZE", "1")) > 1:
+        device = f"cuda:{int(os.environ.get('LOCAL_RANK', '0'))}"  # torchrun: one GPU per process
     cfg = inference_config(preset, steps=steps, hypotheses=hypotheses, points=points, select=select, refine=refine,
-                           flips=flips, solver=solver, seed=seed, threads=threads, device=device)
+                           flips=flips, solver=solver, seed=seed, threads=threads, device=device, precision=precision)
     c = _console()
     # the inputs are checked before the model loads
     req = load_example(input_dir) if input_dir is not None else None
@@ -331,9 +340,12 @@ def predict(
         c.print("seconds: " + ", ".join(f"{k} {v:.3f}" for k, v in e.times.items()))
         c.print(f"wrote {out}/pose.json, overlay.png, scene.ply")
         return {"ok": 0, "low_confidence": EXIT_LOW_CONFIDENCE, "failed": EXIT_FAILED}[e.status]
+    if sh is not None:
+        out = shard_csv_path(out, sh)
+        c.print(f"shard {sh[0]}/{sh[1]} -> {out}")
     summary = predict_dataset(est, dataset, split, out, masks=masks, detections=detections, targets_filename=targets,
                               resume=resume, max_images=max_images, overlays_dir=overlays, strict=strict,
-                              progress=not _QUIET["on"])
+                              progress=not _QUIET["on"], shard=sh)
     m = summary["mean_seconds_per_object"]
     c.print(f"{summary['estimates']} estimates on {summary['images']} images ({summary['resumed_images']} resumed; "
             f"{summary['low_confidence']} low-confidence, {summary['failed']} failed, {summary['skipped']} skipped) -> {out}")
@@ -343,6 +355,16 @@ def predict(
                 f"{'; '.join(summary['skip_reasons'][:3])}); all in {out}.skipped.jsonl")
         return EXIT_SKIPS
     return 0
+
+
+@app.command("merge-results")
+def merge_results_cmd(
+    shards: list[Path] = typer.Argument(..., help="the FILE.shard-I-of-N.csv files of every shard"),
+    out: Path = typer.Option(..., "--out", help="merged results CSV"),
+):
+    """Join the CSVs of a sharded `flose predict --shard I/N` run into one BOP CSV (settings checked)."""
+    s = merge_results(out, shards)
+    _console().print(f"{s['estimates']} estimates on {s['images']} images from {len(shards)} shards -> {out}")
 
 
 @app.command()

@@ -56,6 +56,7 @@ API -- the two ways to call the model
 from __future__ import annotations
 
 import math
+from contextlib import nullcontext
 from dataclasses import dataclass, replace
 from typing import Callable
 
@@ -150,6 +151,9 @@ def timestep_embedding(t: Tensor, dim: int, max_period: float = 10000.0) -> Tens
 
 
 def _no_autocast(device_type: str):
+    # devices without autocast (e.g. ``meta``, used by the device tests) have nothing to switch off
+    if not torch.amp.is_autocast_available(device_type):
+        return nullcontext()
     return torch.autocast(device_type=device_type, enabled=False)
 
 

@@ -19,6 +19,8 @@ from flose.registration.types import SolverParams
 SELECTS = ("fitness", "depth", "depth+appearance")
 #: One subsample of T and Q per object shared by its hypotheses, or one per hypothesis.
 DRAWS = ("shared", "per-hypothesis")
+#: Arithmetic of the networks: float32, or bfloat16 autocast around the encoder/condition and the flow sampling.
+PRECISIONS = ("fp32", "bf16")
 #: A pose whose depth check (``PoseEstimate.score`` before the detection score) is below this is reported as
 #: low confidence. How it was chosen: docs/inference.md#confidence.
 LOW_CONFIDENCE = 0.5
@@ -34,7 +36,9 @@ class InferenceConfig:
     and chosen from again (0: off, the paper). flips: with ``refine``, also try each refined pose turned by 180
     degrees about the model's principal axes. draws: one of :data:`DRAWS`. solver: a
     :func:`flose.registration.solve.solve_pose` method; solver_params its settings (mm). seed: the noise and
-    subsample seed. device: torch device of the networks. threads: torch CPU threads (None: torch's default).
+    subsample seed. device: torch device of the networks. precision: one of :data:`PRECISIONS` (``bf16``:
+    ``torch.autocast(device, bfloat16)`` around the encoder, the condition and the flow sampling; T_hat is
+    returned in float32, the solver is unchanged). threads: torch CPU threads (None: torch's default).
     low_confidence: depth-check threshold under which a pose is reported as ``low_confidence``.
     """
 
@@ -49,6 +53,7 @@ class InferenceConfig:
     solver_params: SolverParams = field(default_factory=SolverParams)
     seed: int = 0
     device: str = "cpu"
+    precision: str = "fp32"
     threads: int | None = None
     low_confidence: float = LOW_CONFIDENCE
 
@@ -70,6 +75,8 @@ class InferenceConfig:
             bad("draws", f"unknown point draws {self.draws!r}", f"use one of {', '.join(DRAWS)}")
         if self.solver not in available_methods():
             bad("solver", f"unknown solver {self.solver!r}", f"use one of {', '.join(available_methods())}")
+        if self.precision not in PRECISIONS:
+            bad("precision", f"unknown precision {self.precision!r}", f"use one of {', '.join(PRECISIONS)}")
         if self.threads is not None and (not isinstance(self.threads, int) or self.threads < 1):
             bad("threads", f"{self.threads!r} is not a positive thread count", "leave it unset or use e.g. 1")
         if not 0.0 <= float(self.low_confidence) <= 1.0:

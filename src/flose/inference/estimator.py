@@ -28,6 +28,7 @@ import hashlib
 import json
 import os
 import time
+from contextlib import nullcontext
 from pathlib import Path
 from typing import Protocol
 
@@ -248,7 +249,8 @@ class PoseEstimator:
             else:
                 samples.append(make_sample(v.obj.qs, v.cloud, self.n_points, np.random.default_rng([cfg.seed, v.index])))
         batch = collate(samples, self.cfg.feat_dim, self.device)
-        with torch.no_grad():
+        amp = torch.autocast(self.device.type, dtype=torch.bfloat16) if cfg.precision == "bf16" else nullcontext()
+        with torch.no_grad(), amp:
             te = time.perf_counter()
             # once per object, shared by its H flow samples (per-hypothesis draws: once per sample)
             cond = self.model.condition(batch)
@@ -259,6 +261,7 @@ class PoseEstimator:
             times["encoder"] = time.perf_counter() - te
             tf = time.perf_counter()
             t_hat = self.proposer(batch, cond, samples, [v.request for v in views for _ in range(H)])
+            t_hat = np.asarray(t_hat, dtype=np.float32)  # float32 whatever the autocast dtype
             times["flow"] = time.perf_counter() - tf
         ts = time.perf_counter()
         items, diams, T_mm = [], [], {}

@@ -14,12 +14,18 @@ Example folder (``flose predict --input DIR``), the megapose habit::
 
 -> ``OUT/pose.json`` (R row-major, t mm, score, per-stage seconds), ``OUT/overlay.png``, ``OUT/scene.ply``
 (the observed points in grey-to-colour plus the posed model's vertices in red, camera frame, mm).
+
+Sharded runs (``flose predict --dataset ... --shard I/N``, or automatically under torchrun): shard ``I`` estimates the
+images whose index in the sorted image list is ``I`` modulo ``N`` and writes ``FILE.shard-I-of-N.csv`` with its own
+summary; ``flose merge-results`` (:func:`merge_results`) checks the shards' settings and joins them into one CSV.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+import os
+import re
 import shutil
 import time
 from collections import defaultdict
@@ -33,7 +39,7 @@ from flose.geometry.mesh import compute_model_info
 from flose.geometry.render import Renderer
 from flose.inference.estimator import PoseEstimator
 from flose.inference.types import MIN_MEDIAN_DEPTH_MM, PoseEstimate, PoseRequest, StageTimes
-from flose.io.bop import BopDataset, parse_camera, read_detections, write_results_csv
+from flose.io.bop import BopDataset, parse_camera, read_detections, read_results_csv, write_results_csv
 from flose.io.files import atomic_write_bytes, check_writable, read_depth, read_json, read_mask, read_rgb, write_json, write_png
 from flose.io.mesh import load_mesh, write_points_ply
 from flose.types import Estimate, Symmetries
@@ -140,12 +146,43 @@ class ResultsJournal:
         return out
 
 
+def parse_shard(spec: str) -> tuple[int, int]:
+    """``"I/N"`` -> ``(I, N)`` with ``0 <= I < N``; anything else is a one-line :class:`FloseInputError`."""
+    m = re.fullmatch(r"\s*(-?\d+)\s*/\s*(-?\d+)\s*", str(spec))
+    if m is None:
+        raise FloseInputError(None, f"--shard {spec!r} is not I/N", "pass e.g. --shard 0/4 (shard I of N, I in 0..N-1)",
+                              field="--shard")
+    i, n = int(m.group(1)), int(m.group(2))
+    if n < 1:
+        raise FloseInputError(None, f"--shard {spec}: N = {n} is below 1", "pass N >= 1 shards", field="--shard")
+    if not 0 <= i < n:
+        raise FloseInputError(None, f"--shard {spec}: index {i} is not in 0..{n - 1}", f"pass I in 0..{n - 1}",
+                              field="--shard")
+    return i, n
+
+
+def shard_from_env() -> tuple[int, int] | None:
+    """``(RANK, WORLD_SIZE)`` under torchrun with more than one process, else None."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    return (int(os.environ.get("RANK", "0")), world) if world > 1 else None
+
+
+def shard_csv_path(out_csv: str | Path, shard: tuple[int, int]) -> Path:
+    """``OUT.csv`` -> ``OUT.shard-I-of-N.csv``: the CSV shard ``I`` of ``N`` writes."""
+    p = Path(out_csv)
+    return p.with_name(f"{p.stem}.shard-{shard[0]}-of-{shard[1]}{p.suffix or '.csv'}")
+
+
 def predict_dataset(est: PoseEstimator, dataset: str | Path, split: str, out_csv: str | Path, *,
                     masks: str = "gt", detections: str | Path | None = None,
                     targets_filename: str = "test_targets_bop19.json", resume: bool = True, progress: bool = True,
-                    max_images: int | None = None, overlays_dir: str | Path | None = None, strict: bool = False) -> dict:
+                    max_images: int | None = None, overlays_dir: str | Path | None = None, strict: bool = False,
+                    shard: tuple[int, int] | None = None) -> dict:
     """Estimate every target of a BOP split; write the results CSV, ``FILE.csv.summary.json`` (counts, stage times and
     the inference settings) and, when images or instances were skipped, ``FILE.csv.skipped.jsonl``.
+
+    shard: ``(I, N)``: only the images whose index in the sorted image list (after ``max_images``) is ``I`` modulo
+    ``N``; the summary then records the shard and its images (for :func:`merge_results`).
 
     One bad image (unreadable depth or RGB, missing mask, bad camera) or instance is skipped and recorded, unless
     ``strict``. A failed pose gives no CSV row (BOP counts it as a miss); low-confidence poses are written and counted.
@@ -170,6 +207,12 @@ def predict_dataset(est: PoseEstimator, dataset: str | Path, split: str, out_csv
         images = images[:max_images]
     if not images:
         raise FloseInputError(ds.root / split, "no target images to estimate", "check --split and the targets file")
+    n_all = len(images)
+    if shard is not None:
+        i_sh, n_sh = int(shard[0]), int(shard[1])
+        if n_sh < 1 or not 0 <= i_sh < n_sh:
+            raise FloseInputError(None, f"shard {i_sh}/{n_sh} is out of range", "use I in 0..N-1 and N >= 1", field="shard")
+        images = images[i_sh::n_sh]
     missing = check_coverage(est, ds, [tg.obj_id for k in images for tg in by_image[k]])
     if missing and not est.allow_unseen:
         raise FloseInputError(ds.root / "models", f"the checkpoint {est.run_dir} was not trained on objects {missing} of this dataset",
@@ -183,7 +226,8 @@ def predict_dataset(est: PoseEstimator, dataset: str | Path, split: str, out_csv
     fingerprint = {"dataset": str(ds.root.resolve()), "split": split, "targets": targets_filename,
                    "targets_file": _file_digest(ds.root / targets_filename), "masks": masks,
                    "detections": _file_digest(Path(detections)) if detections is not None else None,
-                   "checkpoint": est.checkpoint_digest(), "config": est.config.to_dict(), "max_images": max_images}
+                   "checkpoint": est.checkpoint_digest(), "config": est.config.to_dict(), "max_images": max_images,
+                   "shard": list(shard) if shard is not None else None}
     journal = ResultsJournal(out_csv.with_name(out_csv.name + ".partial.jsonl"), fingerprint)
     skipped_path = out_csv.with_name(out_csv.name + ".skipped.jsonl")
     done = journal.open(resume)
@@ -254,9 +298,97 @@ def predict_dataset(est: PoseEstimator, dataset: str | Path, split: str, out_csv
                "mean_seconds_per_object": stage.mean(), "objects_timed": stage.n,
                "mean_seconds_per_image": float(np.mean(timed)) if timed else 0.0,
                "object_preparation_s": t_prep, "csv": str(out_csv), "inference_config": est.config.to_dict(),
-               "checkpoint": str(est.run_dir)}
+               "checkpoint": str(est.run_dir), "settings": {k: v for k, v in fingerprint.items() if k not in ("config", "shard")},
+               "shard": list(shard) if shard is not None else None, "images_total": n_all}
+    if shard is not None:
+        summary["image_keys"] = [list(k) for k in images]
     write_json(out_csv.with_name(out_csv.name + ".summary.json"), summary)
     journal.path.unlink()
+    return summary
+
+
+def _comparable(d: dict) -> dict:
+    """A summary's settings without those that may differ between the shards of one run (each its own GPU)."""
+    return {k: v for k, v in d.items() if k not in ("device", "threads")}
+
+
+def merge_results(out_csv: str | Path, shard_csvs: list[str | Path]) -> dict:
+    """Join the CSVs of the shards of one sharded run (:func:`predict_dataset` with ``shard``) into one BOP CSV.
+
+    Each shard needs its ``SHARD.csv.summary.json``. Refused (one-line :class:`FloseInputError`): a missing or
+    unsharded summary, shards of different ``N`` or a repeated or missing index, other inference settings, checkpoint,
+    dataset, split, targets or masks, and an image in two shards. Rows are ordered by (scene_id, im_id) as a
+    one-process run writes them. Writes ``FILE.csv.summary.json`` (the shards' counts added up) and, when a shard
+    skipped items, ``FILE.csv.skipped.jsonl``. Returns the summary."""
+    if not shard_csvs:
+        raise FloseInputError(None, "no shard CSVs to merge", "pass the FILE.shard-I-of-N.csv files of every shard")
+    out_csv = check_writable(out_csv, "merged results CSV")
+    sums, paths = [], [Path(p) for p in shard_csvs]
+    for p in paths:
+        sp = p.with_name(p.name + ".summary.json")
+        if not p.is_file():
+            raise FloseInputError(p, "shard CSV not found", "pass the FILE.shard-I-of-N.csv files `flose predict --shard` wrote")
+        if not sp.is_file():
+            raise FloseInputError(sp, "the shard's summary is missing", "merge only CSVs written by `flose predict --shard I/N`")
+        s = read_json(sp, "shard summary")
+        if not isinstance(s, dict) or not s.get("shard") or "inference_config" not in s or "settings" not in s:
+            raise FloseInputError(sp, "not the summary of a sharded run", "merge only CSVs written by `flose predict --shard I/N`")
+        sums.append(s)
+    ref, ref_p = sums[0], paths[0]
+    n = int(ref["shard"][1])
+    seen: dict[int, Path] = {}
+    for p, s in zip(paths, sums):
+        i, n_i = int(s["shard"][0]), int(s["shard"][1])
+        if n_i != n:
+            raise FloseInputError(p, f"shard {i} of {n_i}, but {ref_p.name} is one of {n}", "merge the shards of one run")
+        if i in seen:
+            raise FloseInputError(p, f"shard {i}/{n} is given twice (also {seen[i]})", "pass each shard once")
+        seen[i] = p
+        for key, what in (("inference_config", "inference settings"), ("settings", "checkpoint or data settings")):
+            mine, theirs = _comparable(s[key]), _comparable(ref[key])
+            if mine != theirs:
+                diff = sorted(k for k in set(mine) | set(theirs) if mine.get(k) != theirs.get(k))
+                raise FloseInputError(p, f"its {what} differ from {ref_p.name}'s ({', '.join(diff)})",
+                                      "merge only shards run with the same checkpoint, data and settings")
+    missing = sorted(set(range(n)) - set(seen))
+    if missing:
+        raise FloseInputError(None, f"shards {missing} of {n} are missing", f"pass all {n} shard CSVs")
+    owner: dict[tuple[int, int], Path] = {}
+    for p, s in zip(paths, sums):
+        for k in s.get("image_keys", []):
+            k = (int(k[0]), int(k[1]))
+            if k in owner:
+                raise FloseInputError(p, f"image {k} is also in {owner[k].name}", "merge the shards of one run")
+            owner[k] = p
+    rows = []
+    for p in paths:
+        for e in read_results_csv(p):
+            k = (e.scene_id, e.im_id)
+            if owner.get(k, p) != p:
+                raise FloseInputError(p, f"image {k} has rows here and in {owner[k].name}", "merge the shards of one run")
+            owner[k] = p
+            rows.append(e)
+    rows.sort(key=lambda e: (e.scene_id, e.im_id))  # stable: an image's rows keep their order
+    write_results_csv(out_csv, rows)
+    skipped = [p.with_name(p.name + ".skipped.jsonl") for p in paths]
+    skipped = [q for q in skipped if q.is_file()]
+    if skipped:
+        atomic_write_bytes(out_csv.with_name(out_csv.name + ".skipped.jsonl"), b"".join(q.read_bytes() for q in skipped))
+    add = lambda k: sum(s.get(k, 0) for s in sums)  # noqa: E731
+    objs = add("objects_timed")
+    stage_keys = sorted({k for s in sums for k in s.get("mean_seconds_per_object", {})})
+    summary = {"images": add("images"), "resumed_images": add("resumed_images"), "estimates": len(rows),
+               "failed": add("failed"), "low_confidence": add("low_confidence"), "skipped_images": add("skipped_images"),
+               "skipped": add("skipped"), "skip_reasons": [r for s in sums for r in s.get("skip_reasons", [])][:5],
+               "mean_seconds_per_object": {k: sum(s["mean_seconds_per_object"].get(k, 0.0) * s.get("objects_timed", 0)
+                                                  for s in sums) / max(1, objs) for k in stage_keys},
+               "objects_timed": objs,
+               "mean_seconds_per_image": sum(s.get("mean_seconds_per_image", 0.0) * s.get("images", 0) for s in sums)
+               / max(1, add("images")),
+               "object_preparation_s": max(s.get("object_preparation_s", 0.0) for s in sums), "csv": str(out_csv),
+               "inference_config": ref["inference_config"], "checkpoint": ref["checkpoint"], "settings": ref["settings"],
+               "shard": None, "images_total": ref.get("images_total"), "merged_from": [str(p) for p in paths]}
+    write_json(out_csv.with_name(out_csv.name + ".summary.json"), summary)
     return summary
 
 
