@@ -218,3 +218,45 @@ def test_ddp_with_a_time_budget_stops_every_process_at_the_same_step(data, tmp_p
             pytest.fail("DDP run with --max-minutes did not finish (the processes disagreed on when to stop)")
     st = json.loads((run / "train_state" / "flow.json").read_text())
     assert st["progress"] == 1.0 and 1 <= st["step"] < 100000  # both stopped by the budget (no step count: that is the clock)
+
+
+def _prep_worker(rank, world, port, data, run, cfg):
+    os.environ.update(WORLD_SIZE=str(world), RANK=str(rank), LOCAL_RANK=str(rank), MASTER_ADDR="127.0.0.1",
+                      MASTER_PORT=str(port))
+    torch.set_num_threads(1)
+    from flose.training.data import TrainData
+
+    from flose.training import data as data_module
+
+    real_fit = data_module.PCAProjector.fit
+
+    def fit(self, x):  # leaves a mark per process that fits a PCA
+        (run / f"fitted-by-rank-{rank}").touch()
+        return real_fit(self, x)
+
+    data_module.PCAProjector.fit = fit
+    torch.distributed.init_process_group("gloo")
+    TrainData(cfg, data, "train_pbr", run, progress=False)
+    torch.distributed.destroy_process_group()
+
+
+def test_ddp_data_preparation_is_split_and_gives_the_one_process_cache(data, tmp_path):
+    """Two processes prepare from scratch (rank 0: query features + PCA; each rank half of the images): the cache
+    and the PCA basis they leave are bit-identical to one process's, and the per-rank shards are gone."""
+    from flose.training.data import TrainData
+
+    torch.set_num_threads(1)
+    cfg = _cfg()
+    one, two = tmp_path / "one", tmp_path / "two"
+    TrainData(cfg, data, "train_pbr", one, progress=False)
+    mp.spawn(_prep_worker, args=(2, _free_port(), data, two, cfg), nprocs=2, join=True)
+    c1, c2 = sorted((one / "cache").iterdir()), sorted((two / "cache").iterdir())
+    assert [p.name for p in c1] == [p.name for p in c2] and len(c1) == 1  # no shard left behind
+    a, b = load_safetensors(c1[0]), load_safetensors(c2[0])
+    assert a.keys() == b.keys()
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+    # (the files' bytes differ: safetensors orders the metadata keys of its header at random)
+    p1, p2 = load_safetensors(one / "pca.safetensors"), load_safetensors(two / "pca.safetensors")
+    assert p1.keys() == p2.keys() and all(torch.equal(p1[k], p2[k]) for k in p1)
+    assert sorted(p.name for p in two.glob("fitted-by-rank-*")) == ["fitted-by-rank-0"]  # only rank 0 fitted the PCA

@@ -7,6 +7,12 @@ exactly the samples of an uninterrupted single-process run.
 
 The preparation is cached in ``RUN_DIR/cache/`` (safetensors, float32 points and float16 features), keyed by
 everything it depends on, so a restarted run does not redo it.
+
+Under torchrun (``torch.distributed`` initialised, W processes) the preparation is split: rank 0 computes the query
+features and fits the PCA (``RUN_DIR/pca.safetensors``, the raw query features in ``RUN_DIR/features``), the others
+load them after a barrier; each rank lifts the images whose index is its rank modulo W into its own cache shard;
+after a second barrier every rank reads all shards back in the one-process order, rank 0 writes the one cache file a
+one-process run writes and removes the shards. The result is bit-identical to a one-process preparation.
 """
 
 from __future__ import annotations
@@ -30,6 +36,18 @@ from flose.flow.cfm import sample_time
 from flose.io.bop import BopDataset
 from flose.model import collate
 from flose.samples import Augment, QuerySet, TargetCloud, lift_target, make_sample
+
+
+def _dist() -> tuple[int, int]:
+    """(world size, rank) of an initialised torch.distributed group, else (1, 0)."""
+    if torch.distributed.is_available() and torch.distributed.is_initialized():
+        return torch.distributed.get_world_size(), torch.distributed.get_rank()
+    return 1, 0
+
+
+def _barrier(world: int) -> None:
+    if world > 1:
+        torch.distributed.barrier()
 
 
 def _is_val(scene_id: int, im_id: int, frac: float) -> bool:
@@ -77,18 +95,26 @@ class TrainData:
             self._load_cache(cache)
             return
         cfg = self.cfg
+        world, rank = _dist()
         backend = None
         if cfg.use_appearance:
             backend = make_backend(cfg.appearance)
             # S^Q and the PCA first (it is fitted on S^Q only): each target's features are then projected to
-            # F as soon as they are computed, so the raw G-wide features of the whole split never sit in RAM
-            self._appearance(backend)
+            # F as soon as they are computed, so the raw G-wide features of the whole split never sit in RAM.
+            # Under DDP rank 0 computes and saves them, the others read them back
+            if rank == 0:
+                self._appearance(backend)
+            _barrier(world)
+            if rank != 0:
+                self._appearance(backend, load=True)
         images = []
         for sc in self.ds.scene_ids(self.split):
             for im in self.ds.image_ids(self.split, sc):
                 images.append((sc, im))
         if max_images:
             images = images[:max_images]
+        order = {k: i for i, k in enumerate(images)}
+        images = images[rank::world]  # this rank's share (all of them in one process)
         it = images
         if progress:
             from tqdm import tqdm  # only for the progress bar
@@ -112,27 +138,53 @@ class TrainData:
                 self.instances.append(dict(scene_id=sc, im_id=im, gt_id=g.gt_id, obj_id=g.obj_id, R=g.R, t=g.t,
                                            val=_is_val(sc, im, cfg.train.val_fraction)))
                 self.clouds.append(tc)
-        if self.clouds:
-            self._save_cache(cache)
-            # train on exactly what a restarted run will read back (float32 points, float16 features)
-            self.instances, self.clouds = [], []
-            self._load_cache(cache)
+        if world == 1:
+            if self.clouds:
+                self._save_cache(cache)
+                # train on exactly what a restarted run will read back (float32 points, float16 features)
+                self.instances, self.clouds = [], []
+                self._load_cache(cache)
+            return
+        shards = [cache.with_name(f"{cache.stem}.rank-{r}-of-{world}{cache.suffix}") for r in range(world)]
+        self._save_cache(shards[rank], allow_empty=True)
+        _barrier(world)
+        self.instances, self.clouds = [], []
+        for sh in shards:
+            self._load_cache(sh)
+        # the one-process order: by image (a stable sort keeps an image's instances in their GT order)
+        keep = sorted(range(len(self.instances)),
+                      key=lambda i: order[(self.instances[i]["scene_id"], self.instances[i]["im_id"])])
+        self.instances = [self.instances[i] for i in keep]
+        self.clouds = [self.clouds[i] for i in keep]
+        if rank == 0 and self.clouds:
+            self._save_cache(cache)  # a restart (with any number of processes) reads the one-process cache
+        _barrier(world)
+        if rank == 0:
+            for sh in shards:
+                sh.unlink(missing_ok=True)
 
-    def _appearance(self, backend) -> None:
+    def _appearance(self, backend, load: bool = False) -> None:
         """Query features per object (multi-view, cached), the PCA fitted on S^Q only and applied to S^Q
-        (``self.pca`` then projects every S^T, in ``_prepare``)."""
+        (``self.pca`` then projects every S^T, in ``_prepare``). ``load``: the PCA and the query features that
+        another process (DDP rank 0) computed and saved are read back, nothing is fitted or written."""
         feat_dir = self.run_dir / "features"
         sq = {}
         for o, qs in self.query.items():
             sq[o] = query_features(backend, qs.model, qs.points, n_views=self.cfg.appearance_views, cache_dir=feat_dir).features
-        pca = PCAProjector(self.cfg.feat_dim).fit([sq[o] for o in self.obj_ids])
-        pca.save(self.run_dir / "pca.safetensors")
+        if load:
+            pca = PCAProjector.load(self.run_dir / "pca.safetensors")
+        else:
+            pca = PCAProjector(self.cfg.feat_dim).fit([sq[o] for o in self.obj_ids])
+            pca.save(self.run_dir / "pca.safetensors")
         self.pca = pca
         for o, qs in self.query.items():
             qs.features = pca.transform(sq[o]).astype(np.float16)
 
-    def _save_cache(self, path: Path) -> None:
+    def _save_cache(self, path: Path, allow_empty: bool = False) -> None:
         if not self.clouds:
+            if allow_empty:  # a DDP rank whose images had no instances: an empty shard
+                save_safetensors(path, {"offsets": torch.zeros(1, dtype=torch.int64),
+                                        "ids": torch.zeros(0, 5, dtype=torch.int64)})
             return
         cat = lambda name: torch.from_numpy(np.concatenate([getattr(c, name) for c in self.clouds]))  # noqa: E731
         tensors = {"points": cat("points").float(), "normals": cat("normals").float(), "pixels": cat("pixels").int(),
