@@ -28,7 +28,11 @@ from flose.io.bop import BopDataset
 from flose.model import FloseModel
 from flose.training import train
 
-cuda = pytest.mark.cuda
+
+
+def cuda(test):
+    """``@pytest.mark.cuda`` (``pytest -m cuda`` selects them), skipped before any fixture runs without a GPU."""
+    return pytest.mark.cuda(pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA GPU")(test))
 
 
 def _requests(data):
@@ -181,8 +185,6 @@ def test_grad_checkpoint_is_on_in_the_flow_phase_of_the_trainer(monkeypatch):
 
 @cuda
 def test_gpu_gives_the_cpus_poses(tiny_run):
-    if not torch.cuda.is_available():
-        pytest.skip("no CUDA GPU")
     data, run = tiny_run
     reqs = _requests(data)
     a = PoseEstimator(run, InferenceConfig.preset("paper", steps=2)).estimate(reqs)
@@ -196,8 +198,6 @@ def test_gpu_gives_the_cpus_poses(tiny_run):
 
 @cuda
 def test_gpu_training_step_of_each_phase(tiny_run, tmp_path):
-    if not torch.cuda.is_available():
-        pytest.skip("no CUDA GPU")
     data, _ = tiny_run
     c = FloseConfig.preset_config("tiny")
     for amp in ("fp32", "bf16"):
