@@ -7,7 +7,6 @@ items (listed in ``FILE.csv.skipped.jsonl``); 130 interrupted (rerun the same co
 
 from __future__ import annotations
 
-import dataclasses
 import os
 import sys
 import time
