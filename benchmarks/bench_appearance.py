@@ -16,8 +16,8 @@ Measured in two feature spaces: the backend's raw features and the PCA-64 projec
 query features of all evaluated objects (what the flow model sees).  Chance level (a uniformly random
 query point) is reported too.  Run::
 
-    python benchmarks/bench_appearance.py --out bench_appearance.json
-    python benchmarks/bench_appearance.py --backends rgb xfeat dinov2-onnx dinov2:/w/dinov2-giant --objects 1 2 5
+    python -m benchmarks.bench_appearance --out bench_appearance.json
+    python -m benchmarks.bench_appearance --backends rgb xfeat dinov2-onnx dinov2:/w/dinov2-giant --objects 1 2 5
 """
 
 from __future__ import annotations
@@ -274,7 +274,7 @@ def time_random_dinov2(size, objects, args):
         m = objects[0]
         pts = sample_surface(m, args.points, seed=m.obj_id)
         t = time.perf_counter()
-        q = query_features(b, m, pts, settings=ViewSettings(n_views=args.time_views, image_size=S), renderer=Renderer([m]))
+        query_features(b, m, pts, settings=ViewSettings(n_views=args.time_views, image_size=S), renderer=Renderer([m]))
         dt = time.perf_counter() - t
         res[f"query_{S}_s_{args.time_views}views"] = dt
         res[f"query_{S}_s_est_{args.views}views"] = dt * args.views / args.time_views

@@ -1,6 +1,6 @@
 """Evaluation speed: score N estimates (all evaluated, n_top = 0) on the BOP metric test vectors.
 
-    python benchmarks/bench_eval.py --n 1000 [--out bench_eval.json]
+    python -m benchmarks.bench_eval --n 1000 [--out bench_eval.json]
 
 Each of the 80 target images gets N/80 perturbed copies of its estimate; VSD renders every one.
 Reports seconds for MSSD+MSPD only and for all three metrics.

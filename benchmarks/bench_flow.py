@@ -1,7 +1,7 @@
 """Benchmark of the flow model: forward time vs points and precision, Euler sampling time vs steps.
 
-    python benchmarks/bench_flow.py --out bench_flow.json                 # full grid
-    python benchmarks/bench_flow.py --quick --out bench_flow_quick.json   # a few minutes on 2 CPU cores
+    python -m benchmarks.bench_flow --out bench_flow.json                 # full grid
+    python -m benchmarks.bench_flow --quick --out bench_flow_quick.json   # a few minutes on 2 CPU cores
 
 Times are the minimum over ``--repeats`` (robust to other load on a shared machine; medians are in
 the JSON). Forward: ``FlowDiT.forward`` with a prepared (cached) condition, ``B = 1``, ``N`` points per part

@@ -1,6 +1,6 @@
 """Batched ICP (``flose.registration.icp_batch``) vs one problem at a time (``icp``), same problems, same run.
 
-    python benchmarks/bench_icp_batch.py [--objects 1,6,7,4] [--hypotheses 1,4,16,64] [--n 256] [--out FILE.json]
+    python -m benchmarks.bench_icp_batch [--objects 1,6,7,4] [--hypotheses 1,4,16,64] [--n 256] [--out FILE.json]
 
 What the pipeline does with H hypotheses per object: every object of an image has H ICP problems (the same
 observed points T, different starting poses) against its own model. Problems here: a built-in object seen from

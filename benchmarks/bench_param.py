@@ -6,7 +6,7 @@ Task: 4 fixed instances of a rotated, re-sampled ellipsoid (N = 64) with informa
 overfit test), so the model must learn the conditional flow. Reports the median |T_hat - T^r| (diameters) and
 the inlier ratio at 5 % after every 100 steps, for K = 1 and 10 Euler steps.
 
-    python benchmarks/bench_param.py [--steps 600] [--lr 1e-3] [--out bench_param.json]
+    python -m benchmarks.bench_param [--steps 600] [--lr 1e-3] [--out bench_param.json]
 """
 
 from __future__ import annotations

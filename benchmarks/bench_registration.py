@@ -1,6 +1,6 @@
 """Pose solvers (flose.registration): our batched RANSAC / ICP vs Open3D's, at equal success rate.
 
-    python benchmarks/bench_registration.py [--trials 50] [--objects 1,6,7] [--out results.json] [--quick]
+    python -m benchmarks.bench_registration [--trials 50] [--objects 1,6,7] [--out results.json] [--quick]
 
 Problems (tests.helpers.synthetic_problems): a random pose of a built-in asymmetric object (drill 196 mm,
 bracket 156 mm, bunny 102 mm) seen from the camera origin at 600-900 mm; N = 1024 observed points of the
@@ -109,22 +109,15 @@ def bench_ransac(problems, scenario: str, thr: float, iterations: int) -> list[d
     return out
 
 
-def bench_icp(problems, scenario: str, dmax: float, rng) -> list[dict]:
-    """ICP alone from the ground truth perturbed by 5-10 deg and 10 mm (about the object centre)."""
-    inits = []
-    for pr, _ in problems:
-        dR = axis_angle_to_R(rng.normal(size=3), np.radians(rng.uniform(5, 10)))
-        dt = rng.normal(size=3)
-        dt *= 10.0 / np.linalg.norm(dt)
-        c = pr.Q.mean(0)
-        inits.append(compose(dR, c + dt - dR @ c, pr.R_gt, pr.t_gt))
+def _icp_rows(problems, scenario: str, starts, params: dict) -> list[dict]:
+    """Ours vs Open3D's ICP from the same start poses ``starts`` ((R0, t0) per problem), for each ICP mode."""
     out = []
     for mode in ("point_to_point", "point_to_plane"):
-        p = SolverParams(icp_mode=mode, icp_max_distance=dmax)
+        p = SolverParams(icp_mode=mode, **params)
         for name, fn in ((f"ours {mode}", icp), (f"open3d {mode}", o3d_icp)):
-            fn(problems[0][0].T, problems[0][1], *inits[0], p)  # warm-up
+            fn(problems[0][0].T, problems[0][1], *starts[0], p)  # warm-up
             rows = []
-            for (pr, mi), (R0, t0) in zip(problems, inits):
+            for (pr, mi), (R0, t0) in zip(problems, starts):
                 o, ms, cpu = _timed(lambda: fn(pr.T, mi, R0, t0, p))
                 ok, rot, tr = _ok(o.R, o.t, pr)
                 row = {"ok": ok, "rot": rot, "tr": tr, "ms": ms, "cpu_ms": cpu}
@@ -135,24 +128,22 @@ def bench_icp(problems, scenario: str, dmax: float, rng) -> list[dict]:
     return out
 
 
+def bench_icp(problems, scenario: str, dmax: float, rng) -> list[dict]:
+    """ICP alone from the ground truth perturbed by 5-10 deg and 10 mm (about the object centre)."""
+    inits = []
+    for pr, _ in problems:
+        dR = axis_angle_to_R(rng.normal(size=3), np.radians(rng.uniform(5, 10)))
+        dt = rng.normal(size=3)
+        dt *= 10.0 / np.linalg.norm(dt)
+        c = pr.Q.mean(0)
+        inits.append(compose(dR, c + dt - dR @ c, pr.R_gt, pr.t_gt))
+    return _icp_rows(problems, scenario, inits, {"icp_max_distance": dmax})
+
+
 def bench_icp_from_ransac(problems, scenario: str) -> list[dict]:
     """ICP alone from our RANSAC result (the pipeline's case): ours vs Open3D, same start poses."""
     inits = [ransac(pr.T, pr.T_hat, 10.0, SolverParams(seed=i)) for i, (pr, _) in enumerate(problems)]
-    out = []
-    for mode in ("point_to_point", "point_to_plane"):
-        p = SolverParams(icp_mode=mode)
-        for name, fn in ((f"ours {mode}", icp), (f"open3d {mode}", o3d_icp)):
-            fn(problems[0][0].T, problems[0][1], inits[0].R, inits[0].t, p)  # warm-up
-            rows = []
-            for (pr, mi), o in zip(problems, inits):
-                r, ms, cpu = _timed(lambda: fn(pr.T, mi, o.R, o.t, p))
-                ok, rot, tr = _ok(r.R, r.t, pr)
-                row = {"ok": ok, "rot": rot, "tr": tr, "ms": ms, "cpu_ms": cpu}
-                if r.iterations >= 0:
-                    row["iterations"] = r.iterations
-                rows.append(row)
-            out.append(_summary(name, scenario, rows))
-    return out
+    return _icp_rows(problems, scenario, [(o.R, o.t) for o in inits], {})
 
 
 def bench_pipeline(problems, scenario: str) -> list[dict]:

@@ -1,6 +1,6 @@
 """Ray-casting speed: full 640x480 depth, depth in the projected bounding sphere, and shaded RGB (real LM-O can).
 
-    python benchmarks/bench_render.py [--repeats 10]
+    python -m benchmarks.bench_render [--repeats 10]
 """
 
 from __future__ import annotations

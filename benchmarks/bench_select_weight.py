@@ -8,52 +8,44 @@ ground truth are recorded. Then, offline, each weight w picks ``argmax depth + w
 share of objects whose pick is right (MSSD < 0.1 of the diameter) is reported, next to ``oracle`` (the best
 candidate: what any selector could reach from these candidates).
 
-    python benchmarks/bench_select_weight.py --checkpoint RUN --synthetic DIR --held-out DIR [--out FILE.json]
+    python -m benchmarks.bench_select_weight --checkpoint RUN --synthetic DIR --held-out DIR [--out FILE.json] \
+        [--sets synthetic,held_out,tyol,lmo] [--real-seeds 5]
 
 (``--synthetic``: ``flose synth --out DIR --scenes 3 --images-per-scene 5 --seed 1000 --splits test``, the demo's
 split; ``--held-out``: the same with ``--seed 2000``.) The candidates come from the ``depth`` selection's refinement
 (its top 4 by depth), so w changes only the final choice here; ``PoseEstimator(select="depth+appearance")`` also
-uses the sum to pick the 4 it refines. On the real sets the JSON also keeps every candidate per seed.
+uses the sum to pick the 4 it refines. On the real sets the JSON also keeps every candidate per seed. The recording
+is a selector (:class:`Recorder`) that wraps the ``depth`` one: the estimator itself is not changed.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_pipeline import collect, gt_lookup  # noqa: E402
-
+from benchmarks.common import collect, gt_lookup, inference_config, make_estimator, mssd_over_diameter, symmetries
+from flose.inference.selection import DepthSelector
 from flose.io.bop import BopDataset
-from flose.eval.metrics import mssd
-from flose.geometry.symmetry import symmetry_transformations
-from flose.inference.estimator import PoseEstimator
 
 WEIGHTS = (0.0, 0.1, 0.25, 0.5, 1.0, 2.0, 4.0)
 
 
-class Recorder(PoseEstimator):
-    """select='depth'; records (MSSD / diameter, depth check, appearance agreement) of each refined candidate."""
+class Recorder(DepthSelector):
+    """The ``depth`` selection; records (MSSD / diameter, depth check, appearance agreement) of each refined
+    candidate (the pipeline's own checks of each: :class:`flose.inference.selection.Hypothesis`)."""
 
-    def __init__(self, *a, gt=None, syms=None, **kw):
-        super().__init__(*a, **kw)
+    def __init__(self, gt: dict, syms: dict):
         self.gt, self.syms, self.log = gt, syms, []
 
-    def choose_hypothesis(self, r, tc, st, cand):
-        b = super().choose_hypothesis(r, tc, st, cand)
-        if cand and "refined_from" in cand[0].info:
-            R, t = self.gt[r.key]
-            Rs, ts = self.syms[int(r.model.obj_id)]
-            rows = []
-            for c in cand:  # the pipeline's own depth check and appearance agreement of each candidate
-                e = mssd(*c.model_to_camera(), R, t, r.model.vertices, Rs, ts) / r.diameter if c.ok else np.inf
-                rows.append((float(e), float(self._check(r, tc, st, c)), float(self._look(r, tc, st, c))))
-            self.log.append({"key": [int(x) for x in r.key], "rows": rows})
-        return b
+    def keys(self, view, hyps):
+        if hyps and "refined_from" in hyps[0].pose.info:  # the refiner's final choice, not its pick of the top 4
+            rows = [(mssd_over_diameter(view, *h.pose.model_to_camera(), self.gt, self.syms) if h.pose.ok else np.inf,
+                     float(h.depth_check(view)), float(h.appearance_check(view))) for h in hyps]
+            self.log.append({"key": [int(x) for x in view.request.key], "rows": rows})
+        return super().keys(view, hyps)
 
 
 def success(log: list, w: float | None, tau: float = 0.1) -> float:
@@ -67,27 +59,30 @@ def success(log: list, w: float | None, tau: float = 0.1) -> float:
 
 
 def main():
-    ap = argparse.ArgumentParser()
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--checkpoint", default=None)
     ap.add_argument("--synthetic", type=Path, required=True)
     ap.add_argument("--held-out", type=Path, required=True)
     ap.add_argument("--real", type=Path, default=Path("../shared/data/real"))
+    ap.add_argument("--real-seeds", type=int, default=5, help="estimator seeds 0..N-1 on the real sets")
+    ap.add_argument("--sets", default="synthetic,held_out,tyol,lmo", help="which sets to run")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--out", type=Path, default=None)
     a = ap.parse_args()
-    sets = [("synthetic", a.synthetic, [0]), ("held_out", a.held_out, [0])]
-    sets += [(n, a.real / n, list(range(5))) for n in ("tyol", "lmo") if (a.real / n / "test").is_dir()]
+    want = a.sets.split(",")
+    sets = [(n, root, [0]) for n, root in (("synthetic", a.synthetic), ("held_out", a.held_out)) if n in want]
+    sets += [(n, a.real / n, list(range(a.real_seeds))) for n in ("tyol", "lmo") if n in want and (a.real / n / "test").is_dir()]
     report = {"checkpoint": a.checkpoint or "packaged default", "sets": {}}
     for name, root, seeds in sets:
         ds = BopDataset(root)
-        gt = gt_lookup(ds)
-        syms = {o: symmetry_transformations(ds.models_info[o].symmetries) for o in ds.models_info}
-        log = []
+        rec = Recorder(gt_lookup(ds), symmetries(ds))
         for seed in seeds:
-            est = Recorder(a.checkpoint, steps=2, hypotheses=16, points=128, select="depth", refine=4, seed=seed,
-                           threads=a.threads, gt=gt, syms=syms)
+            cfg = inference_config("accurate", steps=2, hypotheses=16, points=128, select="depth", refine=4, flips=True,
+                                   seed=seed, threads=a.threads)
+            est = make_estimator(a.checkpoint, cfg)
+            est.selector = rec
             collect(est, ds)
-            log += est.log
+        log = rec.log
         res = {"objects": len(log), "oracle": success(log, None), **{f"w={w:g}": success(log, w) for w in WEIGHTS}}
         if name in ("tyol", "lmo"):  # one object per seed: keep each candidate (MSSD / diameter, depth, agreement)
             res["candidates_per_seed"] = [[[round(x, 4) for x in row] for row in item["rows"]] for item in log]

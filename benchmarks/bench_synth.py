@@ -1,6 +1,6 @@
 """Throughput of the synthetic BOP generator (flose.synth) at 640 x 480.
 
-    python benchmarks/bench_synth.py [--scenes 2] [--images 10] [--width 640 --height 480] [--out DIR]
+    python -m benchmarks.bench_synth [--scenes 2] [--images 10] [--width 640 --height 480] [--out DIR]
 
 Prints images/s per split and overall (wall clock, including writing every file), and the
 process CPU time per image (less sensitive to other load on the machine).

@@ -1,6 +1,6 @@
 """Cost of one training step of the flow phase against the points per sample N (a benchmark, not a test).
 
-    python benchmarks/bench_train_step.py --dataset data/synth9 --cache-dir runs/cpu45 --points 128,256
+    python -m benchmarks.bench_train_step --dataset data/synth9 --cache-dir runs/cpu45 --points 128,256
 
 Times, on the preset's model (random weights: the cost does not depend on them) and batch, the batch assembly,
 the frozen conditioning (encoder + fusion) and a full optimiser step (forward, backward, AdamW) of the flow phase,

@@ -1,6 +1,6 @@
 """Real TUD-L scan/model pairs (``../shared/data/real/tudl_pairs``): random rigid starts, pose errors per pair.
 
-    python benchmarks/bench_tudl.py [--starts 10] [--method fpfh+icp] [--out tudl.json]
+    python -m benchmarks.bench_tudl [--starts 10] [--method fpfh+icp] [--pairs N] [--out tudl.json]
 
 The pairs are geometry only (no RGB, no mesh: 5000 sampled model points with normals), in RPF's normalised
 frame (~256.3 mm per unit; the GT is the identity). Each scan gets ``--starts`` random rotations (uniform)
@@ -162,12 +162,13 @@ def virtual_view(scan_mm, view_dir, rng, width=640, height=480):
 def run_flose(a, pairs, rng) -> list[dict]:
     from scipy.spatial import cKDTree
 
+    from benchmarks.common import inference_config, make_estimator
+    from flose.inference.types import PoseRequest
     from flose.types import Camera
-    from flose.inference.estimator import OracleFlowEstimator, PoseEstimator, PoseRequest
 
-    kw = dict(steps=a.steps, hypotheses=a.hypotheses, select="depth", threads=1, points=a.points, refine=a.refine,
-              allow_unseen=True)
-    est = OracleFlowEstimator(a.checkpoint, gt={}, **kw) if a.oracle else PoseEstimator(a.checkpoint, **kw)
+    cfg = inference_config("paper", steps=a.steps, hypotheses=a.hypotheses, select="depth", threads=1, points=a.points,
+                           refine=a.refine)
+    est = make_estimator(a.checkpoint, cfg, proposals="oracle" if a.oracle else "flow", gt={}, allow_unseen=True)
     if est.cfg.use_appearance:
         raise SystemExit(f"{a.checkpoint} uses appearance features; the pairs have no RGB: pass a --no-appearance run")
     rows = []
@@ -181,8 +182,8 @@ def run_flose(a, pairs, rng) -> list[dict]:
             depth, mask, K, Rc, tc = virtual_view(scan * MM_PER_UNIT, view / np.linalg.norm(view), rng)
             req = PoseRequest(depth, Camera(K, depth.shape[1], depth.shape[0]), mesh, diameter * MM_PER_UNIT, mask=mask,
                               key=(k, s))
-            if a.oracle:
-                est.gt[req.key] = (Rc, tc)
+            if a.oracle:  # the oracle proposer's ground truth, request by request
+                est.proposer.gt[req.key] = (Rc, tc)
             t0 = time.perf_counter()
             (e,) = est.estimate([req])
             # estimated scan -> model map, normalised units: x_m = R_e^T (x_cam - t_e), x_cam = Rc x + tc
@@ -198,6 +199,7 @@ def main():
     ap.add_argument("--starts", type=int, default=10)
     ap.add_argument("--method", default="fpfh+icp")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--pairs", type=int, default=None, help="the first N pairs only (quick runs)")
     ap.add_argument("--out", type=Path, default=None)
     ap.add_argument("--checkpoint", default=None, help="--method flose: a geometry-only (--no-appearance) run")
     ap.add_argument("--steps", type=int, default=2)
@@ -207,7 +209,7 @@ def main():
     ap.add_argument("--oracle", action="store_true", help="--method flose: the flow replaced by the ground truth "
                     "(30 %% outliers): checks the harness (views, frames, errors) independently of the model")
     a = ap.parse_args()
-    pairs = sorted(p for p in a.root.glob("*/*") if (p / "scan_points.ply").is_file())
+    pairs = sorted(p for p in a.root.glob("*/*") if (p / "scan_points.ply").is_file())[: a.pairs or None]
     if not pairs:
         raise SystemExit(f"no pairs under {a.root} (they come with ../shared)")
     rng = np.random.default_rng(a.seed)

@@ -12,7 +12,7 @@ steps, and two diagnostics that say *why* a model is or is not useful:
 ``--train`` repeats everything on training instances (same draw protocol, augmented as in training): equal
 numbers on both splits mean under-fitting, a large gap over-fitting.
 
-    python benchmarks/eval_model.py --run RUN_DIR --dataset DIR [--split train_pbr] [--n 64] [--steps 1,10,20] [--train]
+    python -m benchmarks.eval_model --run RUN_DIR --dataset DIR [--split train_pbr] [--n 64] [--steps 1,10,20] [--train]
 
 Uses the run's held-out images (the validation split of the training data, never trained on).
 """
@@ -89,6 +89,9 @@ def main():
     torch.set_num_threads(1)
     model, cfg = load_checkpoint(a.run)
     data = TrainData(cfg, a.dataset, a.split, a.run, progress=False)
+    if not data.val_idx:
+        raise SystemExit(f"{a.dataset}/{a.split} has no held-out images (val_fraction {cfg.train.val_fraction} of the "
+                         "images, picked by a hash of scene/image ids): pass a larger split")
     steps = [int(k) for k in a.steps.split(",")]
     res = {"run": str(a.run), "n_samples": a.n, "val_instances": len(data.val_idx),
            "held_out": evaluate(model, data, a.n, steps, val=True)}
