@@ -21,7 +21,7 @@ import time
 import numpy as np
 
 from flose.geometry.rigid import kabsch
-from flose.registration.icp import IcpOutput, evaluate
+from flose.registration.icp import IcpJob, IcpOutput, evaluate
 from flose.registration.icp import icp as icp_ours  # the name `icp` is an argument of fpfh_ransac_icp
 from flose.registration.ransac import RansacOutput
 from flose.registration.types import ModelIndex, PoseResult, SolverParams, _to_numpy
@@ -114,6 +114,12 @@ def o3d_icp(T, Q, R0: np.ndarray, t0: np.ndarray, params: SolverParams = SolverP
     M = np.asarray(res.transformation)
     return IcpOutput(M[:3, :3].copy(), M[:3, 3].copy(), float(res.fitness), float(res.inlier_rmse), -1, True,
                      time.perf_counter() - t_start)
+
+
+def o3d_icp_batch(jobs: list[IcpJob], params: SolverParams = SolverParams()) -> list[IcpOutput]:
+    """:func:`flose.registration.icp.icp_batch`'s problems, each solved by Open3D's ``registration_icp`` (C++; one
+    call per job, same convergence rules as :func:`o3d_icp`)."""
+    return [o3d_icp(j.T, j.model, j.R0, j.t0, params, max_distance=j.max_distance) for j in jobs]
 
 
 def _prepare_fpfh(points: np.ndarray, normals: np.ndarray | None, voxel: float, normal_radius: float,
