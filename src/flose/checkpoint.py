@@ -10,6 +10,8 @@ Layout of ``RUN_DIR`` (every weight file is safetensors: tensors and string meta
     features/              cached per-object query features S^Q (rebuilt from the meshes when absent)
     train_state/           optimiser state per phase, for ``--resume`` (training only)
     metrics_<phase>.csv    training log
+    manifest.json          sha256 and size of each model file (written by ``train`` and ``export_checkpoint``;
+                           verified by :func:`load_checkpoint` when present)
 
 :func:`load_checkpoint` rebuilds the model from it; :func:`export_checkpoint` copies the inference part.
 """
@@ -34,6 +36,83 @@ from flose.model import FloseModel
 PHASES = ("encoder", "flow")
 #: The files whose content defines a trained model (what inference reads).
 MODEL_FILES = ("config.json", "objects.json", "encoder.safetensors", "flow.safetensors", "pca.safetensors")
+#: The manifest of a run directory: {"flose_manifest": 1, "files": {name: {"sha256": hex, "size": bytes}}}.
+MANIFEST = "manifest.json"
+_REEXPORT = "re-export it (`flose export --run RUN --out DIR`) or retrain; do not edit model files by hand"
+
+
+def _one_line(exc: BaseException) -> str:
+    """An exception's message on one line (library messages may span several), at most 200 characters."""
+    msg = " ".join(str(exc).split()) or type(exc).__name__
+    return msg[:200]
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def write_manifest(run_dir: str | Path) -> dict:
+    """Write ``RUN_DIR/manifest.json``: sha256 and size of each model file present (:data:`MODEL_FILES`).
+    Called whenever a run's model files are complete (end of ``train``, ``export_checkpoint``). Returns it."""
+    run_dir = Path(run_dir)
+    files = {}
+    for name in MODEL_FILES:
+        p = run_dir / name
+        if p.is_file():
+            files[name] = {"sha256": _sha256(p), "size": p.stat().st_size}
+    man = {"flose_manifest": 1, "files": files}
+    atomic_write_bytes(run_dir / MANIFEST, (json.dumps(man, indent=2) + "\n").encode())
+    return man
+
+
+def verify_manifest(run_dir: str | Path) -> bool:
+    """Check the model files against ``RUN_DIR/manifest.json`` (when there is one): each listed file must exist
+    with the recorded size and sha256. Raises FloseInputError naming the first file that differs; returns whether
+    a manifest was checked."""
+    run_dir = Path(run_dir)
+    mp = run_dir / MANIFEST
+    if not mp.is_file():
+        return False
+    man = _read_json_file(mp, "checkpoint manifest")
+    files = man.get("files") if isinstance(man, dict) else None
+    if not isinstance(files, dict) or not all(isinstance(v, dict) for v in files.values()):
+        raise FloseInputError(mp, "manifest is not {\"files\": {name: {sha256, size}}}", _REEXPORT)
+    for name, rec in files.items():
+        p = run_dir / str(name)
+        if not p.is_file():
+            raise FloseInputError(p, f"listed in {MANIFEST} but missing", _REEXPORT)
+        size = p.stat().st_size
+        if rec.get("size") is not None and rec.get("size") != size:
+            raise FloseInputError(p, f"modified or corrupt: {size} bytes, {MANIFEST} says {rec.get('size')}", _REEXPORT)
+        if rec.get("sha256") != _sha256(p):
+            raise FloseInputError(p, f"modified or corrupt: sha256 differs from {MANIFEST}", _REEXPORT)
+    return True
+
+
+def _read_json_file(path: Path, what: str):
+    """A checkpoint JSON file, or a one-line FloseInputError (missing, truncated, not UTF-8)."""
+    if not path.is_file():
+        raise FloseInputError(path, f"{what} missing: the checkpoint is incomplete", _REEXPORT)
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except json.JSONDecodeError as exc:
+        raise FloseInputError(path, f"{what} is truncated or corrupt (malformed JSON at line {exc.lineno} col {exc.colno})",
+                              _REEXPORT) from None
+    except UnicodeDecodeError:
+        raise FloseInputError(path, f"{what} is not UTF-8 text (corrupt)", _REEXPORT) from None
+
+
+def read_objects(run_dir: str | Path) -> dict:
+    """``RUN_DIR/objects.json`` (obj_ids, diameters, fingerprints), checked to be a JSON object."""
+    p = Path(run_dir) / "objects.json"
+    d = _read_json_file(p, "objects.json")
+    if not isinstance(d, dict) or not isinstance(d.get("fingerprints", {}), dict):
+        raise FloseInputError(p, "objects.json is not an object with a fingerprints map", _REEXPORT)
+    return d
 
 
 def checkpoint_digest(run_dir: str | Path) -> str:
@@ -57,7 +136,10 @@ def load_safetensors(path: str | Path) -> dict[str, torch.Tensor]:
     """All tensors of a safetensors file (no pickle: the format holds only tensors and string metadata)."""
     if not Path(path).is_file():
         raise FloseInputError(path, "weights file not found", "train first, or pass the run directory of a finished training")
-    return load_file(str(path))
+    try:
+        return load_file(str(path))
+    except Exception as exc:  # safetensors raises SafetensorError (and others) for truncated or corrupt files
+        raise FloseInputError(path, f"weights file is truncated or corrupt ({_one_line(exc)})", _REEXPORT) from None
 
 
 def load_weights(module: nn.Module, tensors: dict[str, torch.Tensor], strict: bool = True, where: str = "") -> dict:
@@ -81,19 +163,55 @@ def load_weights(module: nn.Module, tensors: dict[str, torch.Tensor], strict: bo
 
 
 def load_checkpoint(run_dir: str | Path, device="cpu") -> tuple[FloseModel, FloseConfig]:
-    """Rebuild the model of a run directory (config.json + encoder/flow safetensors)."""
+    """Rebuild the model of a run directory. The checkpoint must be complete: config.json, objects.json,
+    encoder.safetensors, flow.safetensors (and pca.safetensors when the config uses appearance features), each
+    readable, the weights matching the config, and the files matching ``manifest.json`` when there is one.
+    Anything else is refused with a one-line FloseInputError naming the file."""
     run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        raise FloseInputError(run_dir, "checkpoint folder not found", "pass the --out folder of `flose train` or `flose export`")
     p = run_dir / "config.json"
     if not p.is_file():
         raise FloseInputError(p, "not a Flose run directory (config.json missing)", "pass the --out folder of `flose train`")
-    cfg = FloseConfig.from_dict(json.loads(p.read_text()))
-    model = FloseModel(cfg).to(device)
+    verify_manifest(run_dir)
+    raw = _read_json_file(p, "config.json")
+    try:
+        if not isinstance(raw, dict):
+            raise TypeError("not a JSON object")
+        cfg = FloseConfig.from_dict(raw)
+    except (KeyError, TypeError, ValueError, AttributeError) as exc:
+        raise FloseInputError(p, f"config.json is not a Flose config ({type(exc).__name__}: {_one_line(exc)})",
+                              _REEXPORT) from None
+    read_objects(run_dir)
+    need = [f"{name}.safetensors" for name in PHASES] + (["pca.safetensors"] if cfg.use_appearance else [])
+    for name in need:
+        if not (run_dir / name).is_file():
+            fix = ("finish the training (`flose train --resume --out RUN`), then export it" if name in
+                   ("encoder.safetensors", "flow.safetensors") else _REEXPORT)
+            raise FloseInputError(run_dir / name, f"{name} missing: the checkpoint is incomplete", fix)
+    try:
+        model = FloseModel(cfg).to(device)
+    except (TypeError, ValueError, RuntimeError) as exc:
+        raise FloseInputError(p, f"config.json does not build a model ({_one_line(exc)})", _REEXPORT) from None
     for name in PHASES:
         w = run_dir / f"{name}.safetensors"
-        if w.is_file():
-            load_weights(getattr(model, name if name == "encoder" else "flow"), load_safetensors(w), where=str(w))
+        load_weights(getattr(model, name if name == "encoder" else "flow"), load_safetensors(w), where=str(w))
+    if cfg.use_appearance:
+        _check_pca(run_dir / "pca.safetensors")
     model.eval()
     return model, cfg
+
+
+def _check_pca(path: Path) -> None:
+    """The PCA basis opens and holds mean, components and explained_variance."""
+    from safetensors import safe_open
+
+    try:
+        with safe_open(str(path), framework="numpy") as f:
+            for k in ("mean", "components", "explained_variance"):
+                f.get_tensor(k)
+    except Exception as exc:  # SafetensorError and friends for truncated / corrupt files
+        raise FloseInputError(path, f"PCA basis is truncated or corrupt ({_one_line(exc)})", _REEXPORT) from None
 
 
 def export_checkpoint(run_dir: str | Path, out_dir: str | Path, half: bool = True) -> dict:
@@ -102,6 +220,12 @@ def export_checkpoint(run_dir: str | Path, out_dir: str | Path, half: bool = Tru
     computes in float32 after loading). Query features are not copied: the estimator rebuilds them from
     the meshes on first use and caches them. Returns file sizes in bytes."""
     run_dir, out_dir = Path(run_dir), Path(out_dir)
+    if not (run_dir / "config.json").is_file():
+        raise FloseInputError(run_dir / "config.json", "not a Flose run directory (config.json missing)",
+                              "pass the --out folder of `flose train`")
+    verify_manifest(run_dir)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise FloseInputError(out_dir, "export folder is a file", "pass a folder for the checkpoint")
     out_dir.mkdir(parents=True, exist_ok=True)
     sizes = {}
     for name in ("config.json", "objects.json", "pca.safetensors"):
@@ -114,4 +238,5 @@ def export_checkpoint(run_dir: str | Path, out_dir: str | Path, half: bool = Tru
             w = {k: v.half() if v.is_floating_point() else v for k, v in w.items()}
         save_safetensors(out_dir / f"{name}.safetensors", w, {"phase": name, "dtype": "float16" if half else "float32"})
         sizes[f"{name}.safetensors"] = (out_dir / f"{name}.safetensors").stat().st_size
+    write_manifest(out_dir)
     return sizes

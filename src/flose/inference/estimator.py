@@ -25,7 +25,6 @@ as one batched RANSAC and ICP, and through the refinement as one batched ICP.
 from __future__ import annotations
 
 import hashlib
-import json
 import os
 import time
 from pathlib import Path
@@ -34,7 +33,7 @@ from typing import Protocol
 import numpy as np
 import torch
 
-from flose.checkpoint import checkpoint_digest, load_checkpoint
+from flose.checkpoint import checkpoint_digest, load_checkpoint, read_objects
 from flose.errors import FloseInputError
 from flose.features.appearance.pca import PCAProjector
 from flose.features.appearance.query import query_features
@@ -129,8 +128,7 @@ class PoseEstimator:
         self.refiner = DenseRefiner(cfg.refine, cfg.flips, cfg.solver_params, cfg.seed) if cfg.refine else None
         self.proposer = proposer if proposer is not None else FlowProposer(self.model, cfg.steps, cfg.seed)
         self.cache_dir = Path(cache_dir) if cache_dir is not None else self._default_cache()
-        p = self.run_dir / "objects.json"
-        info = json.loads(p.read_text()) if p.is_file() else {}
+        info = read_objects(self.run_dir)
         self.trained_fingerprints = {v: int(k) for k, v in info.get("fingerprints", {}).items()}
         self._objects: dict[str, PreparedObject] = {}
 

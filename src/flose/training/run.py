@@ -9,7 +9,7 @@ from pathlib import Path
 
 import torch
 
-from flose.checkpoint import PHASES, load_safetensors, load_weights
+from flose.checkpoint import MANIFEST, PHASES, load_safetensors, load_weights, write_manifest
 from flose.config import FloseConfig
 from flose.errors import FloseInputError
 from flose.geometry.mesh import mesh_fingerprint
@@ -43,6 +43,8 @@ def train(cfg: FloseConfig, dataset: str | Path, split: str, run_dir: str | Path
     if dev.type == "cuda":
         torch.cuda.set_device(dev)
     cfg_path = run_dir / "config.json"
+    if rank == 0:  # the model files change below: the old manifest no longer holds (a new one is written at the end)
+        (run_dir / MANIFEST).unlink(missing_ok=True)
     if cfg_path.is_file() and resume:
         saved = FloseConfig.from_dict(json.loads(cfg_path.read_text()))
         if resume_steps:
@@ -126,4 +128,5 @@ def train(cfg: FloseConfig, dataset: str | Path, split: str, run_dir: str | Path
         torch.distributed.barrier()
     if rank == 0:
         write_json(run_dir / "train_report.json", report)
+        write_manifest(run_dir)
     return report
