@@ -154,6 +154,34 @@ def lift_target(depth_mm: np.ndarray, K: np.ndarray, mask: np.ndarray, ring_px: 
     return TargetCloud(pts, nrm, pix, ed.astype(np.float32))
 
 
+#: The robust extent of an object's observed points (norm of the 5-95 percentile range per axis) must lie within
+#: these multiples of its diameter; outside, the depth (depth_scale) or the diameter is in other units.
+UNITS_EXTENT_RANGE = (0.12, 3.0)
+
+
+def observed_extent(tc: TargetCloud) -> float:
+    """Robust extent (mm) of the points inside the mask: the norm of the 5-95 percentile range per axis."""
+    pts = tc.points[tc.inside(0.0)]
+    if len(pts) < 2:
+        return float("nan")
+    return float(np.linalg.norm(np.percentile(pts, 95, axis=0) - np.percentile(pts, 5, axis=0)))
+
+
+def check_units(tc: TargetCloud, diameter: float, where: str = "") -> float:
+    """Raise FloseInputError (naming ``where``) when the observed points span far more or far less than the
+    object's diameter (:data:`UNITS_EXTENT_RANGE`): depth_scale off by 10x, depth in metres or 0.1 mm, or a
+    diameter in other units. Returns the extent / diameter ratio."""
+    ext = observed_extent(tc)
+    ratio = ext / float(diameter)
+    lo, hi = UNITS_EXTENT_RANGE
+    if np.isfinite(ratio) and not lo <= ratio <= hi:
+        raise FloseInputError(where or None, f"the object's visible points span {ext:.3g} mm, {ratio:.3g}x its diameter "
+                              f"{float(diameter):.4g} mm: depth_scale or diameter units?",
+                              "depth_mm = png * depth_scale (scene_camera.json / camera.json); diameter in mm "
+                              "(models_info.json / object.json)", field="units")
+    return ratio
+
+
 @dataclass
 class Augment:
     """Training-time perturbations of the observation (all off = identity).

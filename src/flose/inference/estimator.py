@@ -278,14 +278,20 @@ class PoseEstimator:
         R, t = sol.model_to_camera()
         check = pick.depth_check(view)
         look = pick.appearance_check(view) if self.config.select == "depth+appearance" else float("nan")
-        if not sol.ok:
+        message = sol.message
+        ok = sol.ok and bool(np.isfinite(R).all() and np.isfinite(t).all())
+        if ok and not t[2] > 0:  # behind the camera: not a pose of a visible object
+            ok, message = False, f"the pose puts the object behind the camera (t_z = {float(t[2]):.1f} mm)"
+        if not ok:
             status = "failed"
+            if sol.ok:  # refused here: no pose, as for a solver failure
+                R, t = np.eye(3), np.zeros(3)
         elif check < self.config.low_confidence:
             status = "low_confidence"
         else:
             status = "ok"
         return PoseEstimate(
             obj_id=int(view.request.model.obj_id), R=R, t=t,
-            score=check * float(view.request.score) if sol.ok else 0.0, status=status, message=sol.message,
+            score=check * float(view.request.score) if ok else 0.0, status=status, message=message,
             inlier_ratio=float(sol.inlier_ratio), fitness=float(sol.fitness), times={}, T_mm=pick.T_mm,
             T_hat_mm=pick.T_hat_mm, key=view.request.key, check=check, appearance=look)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from flose.inference.types import PoseRequest
-from flose.samples import TargetCloud, lift_target
+from flose.samples import TargetCloud, check_units, lift_target
 
 
 def mask_from_box(depth: np.ndarray, box, diameter: float) -> np.ndarray:
@@ -31,9 +31,13 @@ def mask_from_box(depth: np.ndarray, box, diameter: float) -> np.ndarray:
 
 def lift_request(r: PoseRequest) -> TargetCloud:
     """The request's visible points (at least 16 with valid depth), normals, and the mask they came from (kept on the
-    cloud: the appearance crop and the depth check need it). Raises FloseInputError naming the request's key."""
+    cloud: the appearance crop and the depth check need it). Raises FloseInputError naming the request's key, also
+    when the points' extent disagrees with the diameter (:func:`flose.samples.check_units`: depth_scale or diameter
+    units)."""
     depth = np.asarray(r.depth, dtype=np.float32)
     mask = np.asarray(r.mask, dtype=bool) if r.mask is not None else mask_from_box(depth, r.box, r.diameter)
-    tc = lift_target(depth, r.camera.K, mask, min_points=16, where=str(r.key) if r.key is not None else "")
+    where = str(r.key) if r.key is not None else ""
+    tc = lift_target(depth, r.camera.K, mask, min_points=16, where=where)
+    check_units(tc, r.diameter, where)  # depth_scale off by 10x gives a failed pose with that reason, not nonsense
     tc.mask = mask
     return tc

@@ -15,7 +15,7 @@ import numpy as np
 
 from flose.errors import FloseInputError
 from flose.io.bop import BopDataset, read_results_csv
-from flose.io.files import read_mask
+from flose.io.files import read_json, read_mask
 
 
 @dataclass
@@ -53,6 +53,9 @@ def check_models(ds: BopDataset, report: CheckReport, max_models: int | None = N
         ext = m.vertices.max(0) - m.vertices.min(0)
         diag = float(np.linalg.norm(ext))
         d = info[oid].diameter
+        if d < 5.0:
+            report.problems.append(f"{ds.models_dir / 'models_info.json'}: obj {oid}: diameter {d:.4g} looks like metres, "
+                                   f"not mm (fix: diameters in mm, x 1000)")
         if diag < 5.0:
             report.problems.append(f"{p}: model extent {diag:.4g} looks like metres, not mm (fix: scale the mesh by 1000)")
         if not (0.5 * d <= diag <= 2.0 * d):
@@ -126,28 +129,60 @@ def _check_frame(ds, split, sc, im_id, gts, info, report):
     if med < 50 or med > 20000:
         report.problems.append(f"{sd}/depth/{im_id:06d}.png: median depth {med:.3g} mm is implausible "
                                f"(fix: depth_scale in scene_camera.json; depth_mm = png * depth_scale, now {cam.depth_scale})")
-    # GT translation vs sensor depth at the projected object centre (units check)
+    # GT translation vs sensor depth: the median depth inside each visible mask (else around the projected centre)
+    # against the GT t_z; the visible surface lies within a radius in front of the centre, so the ratio is ~1
+    ratios = []
     for g in gts:
         if g.t[2] <= 0:
             report.problems.append(f"{sd / 'scene_gt.json'}: image {im_id} gt {g.gt_id}: object behind the camera (t_z = {g.t[2]:.1f})")
             continue
-        u, v = (K @ g.t)[:2] / g.t[2]
-        ui, vi = int(round(u)), int(round(v))
-        if 0 <= ui < W and 0 <= vi < H:
-            win = fr.depth[max(vi - 3, 0): vi + 4, max(ui - 3, 0): ui + 4]
-            win = win[win > 0]
-            if win.size:
-                z = float(np.median(win))
-                ratio = z / g.t[2]
-                if ratio > 20 or ratio < 0.05:
-                    report.problems.append(
-                        f"{sd}/depth/{im_id:06d}.png: depth {z:.1f} vs GT t_z {g.t[2]:.1f} mm (ratio {ratio:.3g}): units disagree "
-                        f"(fix: depth_scale, or cam_t_m2c must be mm)")
         pm = sd / "mask_visib" / f"{im_id:06d}_{g.gt_id:06d}.png"
-        if pm.is_file() and g.px_count_visib is not None:
-            m = _guard(report, read_mask, pm, (H, W))
-            if m is not None and abs(int(m.sum()) - int(g.px_count_visib)) > max(3, 0.02 * g.px_count_visib):
-                report.problems.append(f"{pm}: {int(m.sum())} px but scene_gt_info px_count_visib = {g.px_count_visib}")
+        m = _guard(report, read_mask, pm, (H, W)) if pm.is_file() else None
+        z = None
+        if m is not None:
+            inside = fr.depth[m & (fr.depth > 0)]
+            if inside.size >= 16:
+                z = float(np.median(inside))
+        if z is None:
+            u, v = (K @ g.t)[:2] / g.t[2]
+            ui, vi = int(round(u)), int(round(v))
+            if 0 <= ui < W and 0 <= vi < H:
+                win = fr.depth[max(vi - 3, 0): vi + 4, max(ui - 3, 0): ui + 4]
+                win = win[win > 0]
+                z = float(np.median(win)) if win.size else None
+        if z is not None:
+            ratios.append((z / g.t[2], z, g))
+        if m is not None and g.px_count_visib is not None and abs(int(m.sum()) - int(g.px_count_visib)) > max(3, 0.02 * g.px_count_visib):
+            report.problems.append(f"{pm}: {int(m.sum())} px but scene_gt_info px_count_visib = {g.px_count_visib}")
+    if ratios:
+        ratio, z, g = sorted(ratios, key=lambda x: x[0])[len(ratios) // 2]  # the image's median instance
+        if not DEPTH_TZ_RATIO[0] <= ratio <= DEPTH_TZ_RATIO[1]:
+            if g.t[2] < 20.0:
+                report.problems.append(f"{sd / 'scene_gt.json'}: image {im_id}: GT t_z {g.t[2]:.4g} looks like metres "
+                                       f"(sensor depth {z:.1f} mm) (fix: cam_t_m2c in mm)")
+            else:
+                src = _depth_scale_source(ds, sd, im_id)
+                report.problems.append(
+                    f"{src}: image {im_id}: depth_scale {cam.depth_scale:g} looks wrong (units disagree): the depth inside the GT masks is "
+                    f"{z:.1f} mm but the GT t_z is {g.t[2]:.1f} mm (ratio {ratio:.3g}; {sd}/depth/{im_id:06d}.png) "
+                    f"(fix: depth_mm = png * depth_scale; try depth_scale {10.0 ** round(np.log10(cam.depth_scale / ratio)):g})")
+
+
+#: The median sensor depth inside an instance's visible mask over its GT t_z must lie in this range (10x off: wrong
+#: depth_scale).
+DEPTH_TZ_RATIO = (0.4, 2.5)
+
+
+def _depth_scale_source(ds: BopDataset, sd: Path, im_id: int) -> Path:
+    """The file that gives image ``im_id`` its depth_scale: scene_camera.json, or the dataset's camera.json."""
+    p = sd / "scene_camera.json"
+    try:
+        entry = read_json(p, "scene_camera.json").get(str(im_id), {})
+    except (FloseInputError, AttributeError):
+        return p
+    if isinstance(entry, dict) and "depth_scale" not in entry and (ds.root / "camera.json").is_file():
+        return ds.root / "camera.json"
+    return p
 
 
 def check_results(ds: BopDataset, results: str | Path, split: str, report: CheckReport) -> None:

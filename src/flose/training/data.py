@@ -29,7 +29,7 @@ from flose.features.appearance.target import target_features
 from flose.flow.cfm import sample_time
 from flose.io.bop import BopDataset
 from flose.model import collate
-from flose.samples import Augment, QuerySet, TargetCloud, lift_target, make_sample
+from flose.samples import Augment, QuerySet, TargetCloud, check_units, lift_target, make_sample
 
 
 def _is_val(scene_id: int, im_id: int, frac: float) -> bool:
@@ -94,6 +94,7 @@ class TrainData:
             from tqdm import tqdm  # only for the progress bar
 
             it = tqdm(images, desc=f"lifting {self.split}", unit="img")
+        units_bad, units_first = 0, None
         for sc, im in it:
             gts = [g for g in self.ds.scene_gt(self.split, sc).get(im, []) if g.obj_id in self.query
                    and (g.visib_fract is None or g.visib_fract >= cfg.min_visib_fract)
@@ -106,12 +107,23 @@ class TrainData:
                     tc = lift_target(fr.depth, fr.camera.K, fr.masks_visib[g.gt_id], min_points=cfg.min_px // 2)
                 except FloseInputError:
                     continue  # too few valid depth pixels: not a useful training sample
+                try:
+                    check_units(tc, self.diameters[g.obj_id])
+                except FloseInputError as e:  # one odd instance is skipped; most of them: the units are wrong
+                    units_bad += 1
+                    units_first = units_first or (self.ds.scene_dir(self.split, sc) / "scene_camera.json", e.problem)
+                    continue
                 if backend is not None:
                     raw = target_features(backend, fr.rgb, fr.masks_visib[g.gt_id], tc.pixels)
                     tc.features = self.pca.transform(raw).astype(np.float16)
                 self.instances.append(dict(scene_id=sc, im_id=im, gt_id=g.gt_id, obj_id=g.obj_id, R=g.R, t=g.t,
                                            val=_is_val(sc, im, cfg.train.val_fraction)))
                 self.clouds.append(tc)
+        if units_bad >= 3 and units_bad > len(self.clouds):
+            raise FloseInputError(units_first[0], f"{units_bad} of {units_bad + len(self.clouds)} training instances "
+                                  f"disagree with their diameters (first: {units_first[1]})",
+                                  "fix depth_scale (depth_mm = png * depth_scale) or the models_info.json diameters; "
+                                  "`flose check DATASET` shows which")
         if self.clouds:
             self._save_cache(cache)
             # train on exactly what a restarted run will read back (float32 points, float16 features)
