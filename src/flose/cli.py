@@ -7,7 +7,6 @@ items (listed in ``FILE.csv.skipped.jsonl``); 130 interrupted (rerun the same co
 
 from __future__ import annotations
 
-import dataclasses
 import os
 import sys
 import time
@@ -27,7 +26,7 @@ from flose.inference.config import PRESETS as INFERENCE_PRESETS
 from flose.inference.config import InferenceConfig
 from flose.inference.estimator import PoseEstimator
 from flose.inference.runners import load_example, predict_dataset, predict_example
-from flose.io.bop import BopDataset, read_results_csv
+from flose.io.bop import BopDataset, read_detections, read_results_csv
 from flose.io.check import check_dataset
 from flose.io.files import check_writable, write_json, write_png
 from flose.synth import SynthConfig, generate_dataset
@@ -63,6 +62,45 @@ def _root(version: bool = typer.Option(False, "--version", callback=_version, is
     _QUIET["on"] = quiet
 
 
+def _at_least(name: str, value, lo) -> None:
+    """A numeric flag's lower bound (one-line error naming the flag)."""
+    if value is not None and value < lo:
+        raise FloseInputError(None, f"{name} {value} is below {lo}", f"pass {name} {lo} or more", field=name)
+
+
+def _check_device(device: str | None) -> None:
+    """--device: cpu, cuda or cuda:N, and CUDA only when torch sees a GPU (checked before any work)."""
+    if device is None:
+        return
+    import torch  # only to see the devices
+
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError, ValueError):
+        raise FloseInputError(None, f"unknown device {device!r}", "use cpu, cuda or cuda:N", field="--device") from None
+    if dev.type not in ("cpu", "cuda"):
+        raise FloseInputError(None, f"device {device!r} is not supported", "use cpu, cuda or cuda:N", field="--device")
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise FloseInputError(None, f"--device {device}: torch sees no CUDA GPU",
+                              "use --device cpu, or install the CUDA build of torch (see the README)", field="--device")
+    if dev.type == "cuda" and dev.index is not None and dev.index >= torch.cuda.device_count():
+        raise FloseInputError(None, f"--device {device}: only {torch.cuda.device_count()} CUDA devices",
+                              "use cuda:0 .. cuda:N-1", field="--device")
+
+
+def _check_out_folder(out: Path, what: str) -> None:
+    """An output folder: not a file, not under a file, writable (before any work)."""
+    if out.exists() and not out.is_dir():
+        raise FloseInputError(out, f"{what} is a file", "pass a folder", field="--out")
+    check_writable(out / ".flose-write-test", what)
+
+
+def _check_checkpoint(checkpoint: Optional[Path]) -> None:
+    if checkpoint is not None and not checkpoint.is_dir():
+        raise FloseInputError(checkpoint, "checkpoint folder not found", "pass the --out folder of `flose train` or "
+                              "`flose export`, or leave --checkpoint out for the packaged model", field="--checkpoint")
+
+
 def inference_config(preset: str, **overrides) -> InferenceConfig:
     """The preset with the flags the user gave (None = not given) replaced; validated."""
     return InferenceConfig.preset(preset, **{k: v for k, v in overrides.items() if v is not None})
@@ -81,6 +119,18 @@ def synth(
     overwrite: bool = typer.Option(False, "--overwrite", help="replace existing split folders"),
 ):
     """Write a complete synthetic BOP dataset (train_pbr-like and test splits)."""
+    for name, v in (("--width", width), ("--height", height)):
+        if not 16 <= v <= 8192:
+            raise FloseInputError(None, f"{name} {v} is outside 16..8192 pixels", f"pass {name} between 16 and 8192",
+                                  field=name)
+    _at_least("--scenes", scenes, 1)
+    _at_least("--images-per-scene", images_per_scene, 1)
+    if not [x for x in splits.split(",") if x.strip()]:
+        raise FloseInputError(None, f"--splits {splits!r} names no split", "e.g. --splits train_pbr,test", field="--splits")
+    if models is not None and not models.is_dir():
+        raise FloseInputError(models, "models folder not found", "pass a BOP models folder (obj_XXXXXX.ply in mm)",
+                              field="--models")
+    _check_out_folder(out, "dataset folder")
     cfg = SynthConfig(width=width, height=height)
     stats = generate_dataset(out, models_dir=models, scenes=scenes, images_per_scene=images_per_scene, seed=seed,
                              splits=tuple(s for s in splits.split(",") if s), config=cfg, overwrite=overwrite)
@@ -99,6 +149,9 @@ def evaluate(
     targets: str = typer.Option("test_targets_bop19.json", "--targets", help="targets file name in the dataset root"),
 ):
     """Score a results CSV with the BOP 2019 protocol (VSD, MSSD, MSPD, AR)."""
+    if out is not None:
+        check_writable(out, "scores JSON")
+    BopDataset(dataset).scene_ids(split)  # the dataset and split exist (before the progress bar)
     t0 = time.perf_counter()
     scores = evaluate_results(dataset, split, results, targets_filename=targets, progress=True)
     scores["eval_seconds"] = time.perf_counter() - t0
@@ -116,6 +169,7 @@ def check(
     max_images: int = typer.Option(20, "--max-images", help="images per split whose pixels are checked (0 = all)"),
 ):
     """Validate a BOP dataset (files, keys, units, K) and optionally a results CSV."""
+    _at_least("--max-images", max_images, 0)
     rep = check_dataset(dataset, splits=split.split(",") if split else None, results=results,
                         max_images=max_images or None)
     c = _console()
@@ -144,9 +198,14 @@ def show(
     both: bool = typer.Option(False, "--both", help="GT and estimates side by side"),
 ):
     """Write a PNG of one image with GT (or estimated) poses overlaid."""
-    ds = BopDataset(dataset)
-    fr = ds.frame(split, scene, image)
     check_writable(out, "overlay PNG")
+    if results is not None:
+        read_results_csv(results)  # a bad CSV is reported before the image is read
+    ds = BopDataset(dataset)
+    if scene not in ds.scene_ids(split):
+        raise FloseInputError(ds.split_dir(split), f"scene {scene} not found", f"scenes here: {ds.scene_ids(split)}",
+                              field="--scene")
+    fr = ds.frame(split, scene, image)
     gt_poses = [(g.obj_id, g.R, g.t, None, f"GT obj {g.obj_id}") for g in fr.gts]
     est_poses = []
     if results is not None:
@@ -167,7 +226,7 @@ def show(
 
 
 def _check_train_args(dataset, out, split, preset, phase, max_minutes, resume, init, steps_encoder, steps_flow,
-                      batch_size, micro_batch, threads, stop_at_step, overwrite, amp) -> None:
+                      batch_size, micro_batch, threads, stop_at_step, overwrite, amp, device=None) -> None:
     """Every flag and file of `flose train`, before any data preparation."""
     presets = FloseConfig.preset_names()
     if preset not in presets:
@@ -182,6 +241,8 @@ def _check_train_args(dataset, out, split, preset, phase, max_minutes, resume, i
         raise FloseInputError(None, f"--max-minutes {max_minutes} is not positive", "pass a positive budget in minutes")
     if amp not in (None, "bf16", "fp32", "auto"):
         raise FloseInputError(None, f"unknown --amp {amp!r}", "use bf16, fp32 or auto")
+    _check_device(device)
+    _check_out_folder(out, "run directory")
     if init is not None and not init.exists():
         raise FloseInputError(init, "--init path not found", "pass a run directory or a .safetensors file")
     BopDataset(dataset).scene_ids(split)  # the dataset and split exist (one-line error otherwise)
@@ -236,7 +297,7 @@ def train(
     from dataclasses import replace
 
     _check_train_args(dataset, out, split, preset, phase, max_minutes, resume, init, steps_encoder, steps_flow,
-                      batch_size, micro_batch, threads, stop_at_step, overwrite, amp)
+                      batch_size, micro_batch, threads, stop_at_step, overwrite, amp, device)
     if threads:
         import torch  # only to set the thread count
 
@@ -314,12 +375,15 @@ def predict(
     cfg = inference_config(preset, steps=steps, hypotheses=hypotheses, points=points, select=select, refine=refine,
                            flips=flips, solver=solver, seed=seed, threads=threads, device=device)
     c = _console()
-    # the inputs are checked before the model loads
-    req = load_example(input_dir) if input_dir is not None else None
+    # the inputs, the outputs and the device are checked before the model loads
+    _check_device(device)
+    _check_checkpoint(checkpoint)
+    req = None
+    if input_dir is not None:
+        req = load_example(input_dir)
+        _check_out_folder(out, "output folder")
     if dataset is not None:
-        BopDataset(dataset).scene_ids(split)
-        if detections is not None and not detections.is_file():
-            raise FloseInputError(detections, "detections file not found", "pass the BOP detections JSON")
+        _check_dataset_run(dataset, split, out, masks, detections, targets, max_images)
     est = PoseEstimator(checkpoint, cfg, allow_unseen=allow_unseen)
     name = cfg.matching_preset()
     c.print(f"checkpoint {est.run_dir}; inference {name + ' preset' if name else 'settings'}: {cfg.summary()}")
@@ -343,6 +407,29 @@ def predict(
                 f"{'; '.join(summary['skip_reasons'][:3])}); all in {out}.skipped.jsonl")
         return EXIT_SKIPS
     return 0
+
+
+def _check_dataset_run(dataset: Path, split: str, out: Path, masks: str, detections: Optional[Path], targets: str,
+                       max_images: Optional[int]) -> None:
+    """Every input of `flose predict --dataset` that can be checked without the model."""
+    ds = BopDataset(dataset)
+    ds.scene_ids(split)
+    ds.models_info  # noqa: B018 (read and validated)
+    check_writable(out, "results CSV")
+    if masks not in ("gt", "detections"):
+        raise FloseInputError(None, f"unknown --masks {masks!r}", "use gt (mask_visib) or detections (with --detections FILE)",
+                              field="--masks")
+    if max_images is not None and max_images < 1:
+        raise FloseInputError(None, f"--max-images {max_images} is not positive", "pass a positive count, or leave it out for all",
+                              field="--max-images")
+    if detections is not None:
+        if not detections.is_file():
+            raise FloseInputError(detections, "detections file not found", "pass the BOP detections JSON", field="--detections")
+        read_detections(detections)  # validated now, not after the model has loaded
+    elif masks == "detections":
+        raise FloseInputError(None, "--masks detections needs --detections FILE.json", "pass the BOP detections file",
+                              field="--masks")
+    ds.targets(split, targets, required=targets != "test_targets_bop19.json")
 
 
 @app.command()
@@ -381,6 +468,12 @@ def demo(
     for name, v in (("--scenes", scenes), ("--images-per-scene", images_per_scene)):
         if v < 1:
             raise FloseInputError(None, f"{name} {v} is not positive", f"pass {name} 1 or more")
+    _check_device(device)
+    _check_checkpoint(checkpoint)
+    if real is not None and not real.is_dir():
+        raise FloseInputError(real, "--real folder not found", "pass the folder that holds the BOP sets (lmo/, tyol/)",
+                              field="--real")
+    _check_out_folder(out, "demo folder")
     run_demo(out, cfg, seed=seed, scenes=scenes, images_per_scene=images_per_scene, console=_console(),
              checkpoint=checkpoint, real_root=real)
 

@@ -90,7 +90,8 @@ def evaluate_results(
     root = Path(dataset)
     ds = BopDataset(root, models_dir="models_eval" if (root / "models_eval" / "models_info.json").is_file() else None)
     ests = read_results_csv(results) if not isinstance(results, list) else results
-    targets = ds.targets(split, targets_filename)
+    # a named targets file must exist (a misspelt name would otherwise score every GT instance)
+    targets = ds.targets(split, targets_filename, required=targets_filename != "test_targets_bop19.json")
     if images is not None:
         targets = [t for t in targets if (t.scene_id, t.im_id) in images]
     if not targets:

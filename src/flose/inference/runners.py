@@ -282,6 +282,22 @@ def _diameter(obj: dict, model, model_p: Path, obj_p: Path) -> float:
     return d
 
 
+def _read_box(path: Path) -> tuple[float, float, float, float]:
+    """inputs.json's ``box``: 4 finite numbers [x, y, w, h] px with w, h > 0."""
+    data = read_json(path, "inputs.json")
+    box = data.get("box") if isinstance(data, dict) else None
+    fix = 'write {"box": [x, y, w, h]} in pixels'
+    if not isinstance(box, (list, tuple)) or len(box) != 4:
+        raise FloseInputError(path, "box missing or not [x, y, w, h]", fix)
+    try:
+        vals = tuple(float(v) for v in box)
+    except (TypeError, ValueError):
+        raise FloseInputError(path, f"box {box!r} is not 4 numbers", fix) from None
+    if not all(np.isfinite(vals)) or vals[2] <= 0 or vals[3] <= 0:
+        raise FloseInputError(path, f"box {list(vals)} needs finite values and a positive width and height", fix)
+    return vals
+
+
 def load_example(in_dir: str | Path) -> PoseRequest:
     """Read a user's example folder (see the module docstring), or a bundled one by name (``"lmo_can"``: a real
     LM-O image), into a :class:`PoseRequest` (key: the folder). The model's obj_id is object.json's, else 0
@@ -325,9 +341,7 @@ def load_example(in_dir: str | Path) -> PoseRequest:
         if not mask.any():
             raise FloseInputError(d / "mask.png", "mask is empty", "the object's pixels must be non-zero")
     elif (d / "inputs.json").is_file():
-        box = read_json(d / "inputs.json", "inputs.json").get("box")
-        if box is None or len(box) != 4:
-            raise FloseInputError(d / "inputs.json", "box missing or not [x, y, w, h]", 'write {"box": [x, y, w, h]} in pixels')
+        box = _read_box(d / "inputs.json")
     else:
         raise FloseInputError(d / "mask.png", "no mask.png and no inputs.json with a box", "add the object's mask or a box")
     try:

@@ -49,6 +49,42 @@ def _vec(path, field, value, n, where=""):
     return arr
 
 
+#: What a malformed JSON value raises in int()/float()/indexing; the readers turn these into FloseInputError.
+_BAD_VALUE = (KeyError, TypeError, ValueError, AttributeError, OverflowError, IndexError)
+
+
+def _number(path, field, value, where="", integer=False):
+    """A finite number (an int when ``integer``) from a JSON value, or a one-line FloseInputError."""
+    try:
+        if isinstance(value, bool) or value is None or isinstance(value, (list, dict)):
+            raise TypeError
+        v = float(value)
+        if not math.isfinite(v):
+            raise ValueError
+        if integer:
+            if v != int(v):
+                raise ValueError
+            return int(v)
+        return v
+    except _BAD_VALUE:
+        kind = "an integer" if integer else "a finite number"
+        raise FloseInputError(path, f"{where}{field} = {str(value)[:40]!r} is not {kind}", f"write {field} as {kind}") from None
+
+
+def _id_key(path, k, what="image id") -> int:
+    """A JSON object key that must be an integer id ("0", "12")."""
+    try:
+        return int(k)
+    except _BAD_VALUE:
+        raise FloseInputError(path, f"key {str(k)[:40]!r} is not an {what}", f"keys are integer {what}s") from None
+
+
+def _object(path, data, what, fix):
+    if not isinstance(data, dict):
+        raise FloseInputError(path, f"{what} is not a JSON object ({type(data).__name__})", fix)
+    return data
+
+
 def parse_camera(entry: dict, path, where: str = "", width: int | None = None, height: int | None = None) -> Camera:
     """A ``scene_camera.json`` entry (or root ``camera.json``) -> Camera. K must be 3x3."""
     if not isinstance(entry, dict):
@@ -56,20 +92,25 @@ def parse_camera(entry: dict, path, where: str = "", width: int | None = None, h
     if "cam_K" in entry:
         K = _vec(path, "cam_K", entry["cam_K"], 9, where).reshape(3, 3)
     elif all(k in entry for k in ("fx", "fy", "cx", "cy")):
-        K = np.array([[entry["fx"], 0, entry["cx"]], [0, entry["fy"], entry["cy"]], [0, 0, 1]], dtype=np.float64)
+        fx, fy, cx, cy = (_number(path, k, entry[k], where) for k in ("fx", "fy", "cx", "cy"))
+        K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], dtype=np.float64)
     else:
         raise FloseInputError(path, f"{where}cam_K missing", "add cam_K: 9 numbers, row-major 3x3 intrinsics")
     if "depth_scale" not in entry:
         raise FloseInputError(path, f"{where}depth_scale missing",
                               "add depth_scale: depth_mm = png * depth_scale (1.0 if the PNG stores mm, 0.1 for 0.1 mm units)")
-    ds = float(entry["depth_scale"])
+    ds = _number(path, "depth_scale", entry["depth_scale"], where)
     if not (ds > 0 and math.isfinite(ds)):
         raise FloseInputError(path, f"{where}depth_scale = {ds} is not positive", "depth_mm = png * depth_scale")
     if K[0, 0] <= 0 or K[1, 1] <= 0 or abs(K[2, 2] - 1) > 1e-6 or abs(K[2, 0]) + abs(K[2, 1]) + abs(K[1, 0]) > 1e-6:
         raise FloseInputError(path, f"{where}cam_K {K.ravel().tolist()} is not an upper-triangular pinhole K with K[2,2]=1",
                               "cam_K is [fx, 0, cx, 0, fy, cy, 0, 0, 1]")
-    w = int(entry.get("width", width or round(2 * K[0, 2])))
-    h = int(entry.get("height", height or round(2 * K[1, 2])))
+    w = entry.get("width", width) or round(2 * K[0, 2])
+    h = entry.get("height", height) or round(2 * K[1, 2])
+    w, h = _number(path, "width", w, where, integer=True), _number(path, "height", h, where, integer=True)
+    if not (0 < w <= 100_000 and 0 < h <= 100_000):
+        raise FloseInputError(path, f"{where}image size {w} x {h} is not positive (or cx, cy are off the image)",
+                              "give width and height in pixels; cam_K's cx, cy inside the image")
     return Camera(K=K, width=w, height=h, depth_scale=ds)
 
 
@@ -84,10 +125,7 @@ def parse_models_info(data: dict, path) -> dict[int, ModelInfo]:
         raise FloseInputError(path, "models_info.json is not an object {obj_id: {...}}", "see BOP models_info.json")
     out = {}
     for k, e in data.items():
-        try:
-            oid = int(k)
-        except ValueError:
-            raise FloseInputError(path, f"key {k!r} is not an object id", "keys are integer obj_ids") from None
+        oid = _id_key(path, k, "object id")
         if not isinstance(e, dict) or "diameter" not in e:
             raise FloseInputError(path, f"obj {oid}: diameter missing", "run `flose check` or compute it as the max vertex distance (mm)")
         try:
@@ -96,8 +134,8 @@ def parse_models_info(data: dict, path) -> dict[int, ModelInfo]:
             raise FloseInputError(path, f"obj {oid}: diameter {e['diameter']!r} is not a number", "diameter in mm") from None
         if not (d > 0 and math.isfinite(d)):
             raise FloseInputError(path, f"obj {oid}: diameter {d} is not positive", "diameter in mm")
-        mn = np.array([e.get("min_x", 0.0), e.get("min_y", 0.0), e.get("min_z", 0.0)], dtype=np.float64)
-        sz = np.array([e.get("size_x", 0.0), e.get("size_y", 0.0), e.get("size_z", 0.0)], dtype=np.float64)
+        mn = np.array([_number(path, f"min_{a}", e.get(f"min_{a}", 0.0), f"obj {oid}: ") for a in "xyz"])
+        sz = np.array([_number(path, f"size_{a}", e.get(f"size_{a}", 0.0), f"obj {oid}: ") for a in "xyz"])
         out[oid] = ModelInfo(obj_id=oid, diameter=d, min_xyz=mn, size_xyz=sz, symmetries=parse_symmetries(e, path))
     return out
 
@@ -173,15 +211,19 @@ class BopDataset:
     @lru_cache(maxsize=64)
     def scene_cameras(self, split: str, scene_id: int) -> dict[int, Camera]:
         p = self.scene_dir(split, scene_id) / "scene_camera.json"
-        data = read_json(p, "scene_camera.json")
+        data = _object(p, read_json(p, "scene_camera.json"), "scene_camera.json", "BOP: {im_id: {cam_K, depth_scale}}")
         root_cam = None
         if (self.root / "camera.json").is_file():
-            root_cam = read_json(self.root / "camera.json", "camera.json")
+            root_cam = _object(self.root / "camera.json", read_json(self.root / "camera.json", "camera.json"),
+                               "camera.json", "BOP: {cx, cy, fx, fy, width, height, depth_scale}")
         out = {}
         for k, e in data.items():
+            _id_key(p, k)
             wh = {}
             if root_cam is not None:
                 wh = {"width": root_cam.get("width"), "height": root_cam.get("height")}
+            if not isinstance(e, dict):
+                raise FloseInputError(p, f"image {str(k)[:20]}: camera entry is not an object", "BOP: {cam_K, depth_scale}")
             e2 = dict(e)
             if "depth_scale" not in e2 and root_cam is not None and "depth_scale" in root_cam:
                 e2["depth_scale"] = root_cam["depth_scale"]
@@ -192,29 +234,30 @@ class BopDataset:
     def scene_gt(self, split: str, scene_id: int) -> dict[int, list[GTInstance]]:
         sd = self.scene_dir(split, scene_id)
         p = sd / "scene_gt.json"
-        data = read_json(p, "scene_gt.json")
+        data = _object(p, read_json(p, "scene_gt.json"), "scene_gt.json", "BOP: {im_id: [{obj_id, cam_R_m2c, cam_t_m2c}]}")
         info = {}
         pi = sd / "scene_gt_info.json"
         if pi.is_file():
-            info = read_json(pi, "scene_gt_info.json")
+            info = _object(pi, read_json(pi, "scene_gt_info.json"), "scene_gt_info.json",
+                           "BOP: {im_id: [{bbox_obj, bbox_visib, px_count_visib, visib_fract}]}")
         out = {}
         for k, lst in data.items():
-            im = int(k)
+            im = _id_key(p, k)
+            if not isinstance(lst, list):
+                raise FloseInputError(p, f"image {k}: not a list of GT instances", "BOP: {im_id: [{obj_id, cam_R_m2c, cam_t_m2c}]}")
             infos = info.get(k, info.get(str(im), []))
+            if not isinstance(infos, list):
+                raise FloseInputError(pi, f"image {k}: not a list of GT infos", "one entry per scene_gt.json instance")
             gts = []
             for gi, e in enumerate(lst):
                 where = f"image {k} gt {gi}: "
-                if "obj_id" not in e:
+                if not isinstance(e, dict) or "obj_id" not in e:
                     raise FloseInputError(p, f"{where}obj_id missing", "each entry needs obj_id, cam_R_m2c, cam_t_m2c")
                 R = _vec(p, "cam_R_m2c", e.get("cam_R_m2c"), 9, where).reshape(3, 3)
                 t = _vec(p, "cam_t_m2c", e.get("cam_t_m2c"), 3, where)
-                gi_info = infos[gi] if gi < len(infos) else {}
-                gts.append(GTInstance(
-                    obj_id=int(e["obj_id"]), gt_id=gi, R=R, t=t,
-                    visib_fract=gi_info.get("visib_fract"), px_count_visib=gi_info.get("px_count_visib"),
-                    bbox_obj=tuple(gi_info["bbox_obj"]) if "bbox_obj" in gi_info else None,
-                    bbox_visib=tuple(gi_info["bbox_visib"]) if "bbox_visib" in gi_info else None,
-                ))
+                oid = _number(p, "obj_id", e["obj_id"], where, integer=True)
+                gts.append(GTInstance(obj_id=oid, gt_id=gi, R=R, t=t, **_gt_info(pi, infos[gi] if gi < len(infos) else {},
+                                                                             f"image {k} gt {gi}: ")))
             out[im] = gts
         return out
 
@@ -280,14 +323,32 @@ class BopDataset:
         return parse_targets(read_json(p, "targets file"), p)
 
 
+def _gt_info(path, e, where) -> dict:
+    """The GTInstance fields of one scene_gt_info.json entry (all optional), checked."""
+    if not isinstance(e, dict):
+        raise FloseInputError(path, f"{where}info entry is not an object", "BOP: {bbox_obj, bbox_visib, px_count_visib, visib_fract}")
+    out = {"visib_fract": None, "px_count_visib": None, "bbox_obj": None, "bbox_visib": None}
+    if e.get("visib_fract") is not None:
+        out["visib_fract"] = _number(path, "visib_fract", e["visib_fract"], where)
+    if e.get("px_count_visib") is not None:
+        out["px_count_visib"] = _number(path, "px_count_visib", e["px_count_visib"], where, integer=True)
+    for key in ("bbox_obj", "bbox_visib"):
+        if e.get(key) is not None:
+            out[key] = tuple(int(v) for v in _vec(path, key, e[key], 4, where))
+    return out
+
+
 def parse_targets(data, path) -> list[Target]:
     if not isinstance(data, list):
         raise FloseInputError(path, "targets file is not a JSON list", "BOP: [{im_id, obj_id, scene_id, inst_count}, ...]")
     out = []
     for i, e in enumerate(data):
         try:
-            out.append(Target(int(e["scene_id"]), int(e["im_id"]), int(e["obj_id"]), int(e.get("inst_count", 1))))
-        except (KeyError, TypeError, ValueError):
+            out.append(Target(*(_number(path, k, e[k] if k != "inst_count" else e.get(k, 1), f"entry {i}: ", integer=True)
+                                for k in ("scene_id", "im_id", "obj_id", "inst_count"))))
+        except FloseInputError:
+            raise
+        except _BAD_VALUE:
             raise FloseInputError(path, f"entry {i} lacks scene_id/im_id/obj_id", "BOP: {im_id, obj_id, scene_id, inst_count}") from None
     return out
 
@@ -390,29 +451,81 @@ def read_detections(path: str | Path) -> dict[tuple[int, int], list[Detection]]:
         raise FloseInputError(path, "detections file is not a JSON list", "BOP: [{scene_id, image_id, category_id, score, bbox, segmentation}]")
     out: dict[tuple[int, int], list[Detection]] = defaultdict(list)
     for i, d in enumerate(data):
-        try:
-            sc, im, ob = int(d["scene_id"]), int(d["image_id"]), int(d["category_id"])
-            score = float(d.get("score", 1.0))
-            bbox = tuple(float(v) for v in d["bbox"])
-        except (KeyError, TypeError, ValueError):
-            raise FloseInputError(path, f"entry {i}: needs scene_id, image_id, category_id, bbox", "BOP default detections format") from None
-        if not (math.isfinite(score) and score >= 0.0) or len(bbox) != 4 or not all(math.isfinite(v) for v in bbox):
-            raise FloseInputError(path, f"entry {i}: score {score} or bbox {list(bbox)} is not finite (score >= 0, "
-                                  "bbox [x, y, w, h] px)", "fix or regenerate the detections file")
+        where = f"entry {i}: "
+        if not isinstance(d, dict) or not all(k in d for k in ("scene_id", "image_id", "category_id", "bbox")):
+            raise FloseInputError(path, f"{where}needs scene_id, image_id, category_id, bbox", "BOP default detections format")
+        sc, im, ob = (_number(path, k, d[k], where, integer=True) for k in ("scene_id", "image_id", "category_id"))
+        score = _number(path, "score", d.get("score", 1.0), where)
+        tm = _number(path, "time", d.get("time", -1.0), where)
+        bbox = d["bbox"]
+        if not isinstance(bbox, (list, tuple)) or len(bbox) != 4:
+            raise FloseInputError(path, f"{where}bbox {str(bbox)[:60]} is not [x, y, w, h]", "fix or regenerate the detections file")
+        bbox = tuple(_number(path, "bbox", v, where) for v in bbox)
+        if score < 0.0:
+            raise FloseInputError(path, f"{where}score {score} is negative (score >= 0, bbox [x, y, w, h] px)",
+                                  "fix or regenerate the detections file")
         m = None
         seg = d.get("segmentation")
         if seg is not None:
-            try:
-                rle = seg
-                if isinstance(seg.get("counts"), list):
-                    rle = mask_utils.frPyObjects(seg, seg["size"][0], seg["size"][1])
-                elif isinstance(seg.get("counts"), str):
-                    rle = {"size": seg["size"], "counts": seg["counts"].encode("ascii")}
-                m = mask_utils.decode(rle).astype(bool)
-            except (KeyError, TypeError, ValueError, AttributeError):
-                raise FloseInputError(path, f"entry {i}: segmentation is not a COCO RLE", "{size: [h, w], counts: ...}") from None
-        out[(sc, im)].append(Detection(sc, im, ob, score, bbox, m, float(d.get("time", -1.0))))
+            m = _decode_rle(path, seg, where, mask_utils)
+        out[(sc, im)].append(Detection(sc, im, ob, score, bbox, m, tm))
     return dict(out)
+
+
+def _rle_string_runs(s: str) -> list[int]:
+    """The run lengths of a compressed COCO RLE string (pycocotools' rleFrString, in Python, to check them)."""
+    cnts: list[int] = []
+    p = 0
+    while p < len(s):
+        x = k = 0
+        more = 1
+        while more:
+            if p >= len(s) or k > 7:
+                raise ValueError("truncated RLE string")
+            c = ord(s[p]) - 48
+            x |= (c & 0x1F) << (5 * k)
+            more = c & 0x20
+            p += 1
+            k += 1
+            if not more and (c & 0x10):
+                x |= -1 << (5 * k)
+        if len(cnts) > 2:
+            x += cnts[-2]
+        cnts.append(x)
+    return cnts
+
+
+def _decode_rle(path, seg, where, mask_utils) -> np.ndarray:
+    """A COCO RLE ``{size: [h, w], counts: str | [int]}`` -> (h, w) bool, checked before pycocotools sees it (it
+    trusts its input: a wrong size or count list could read out of bounds or allocate without limit)."""
+    fix = "{size: [h, w], counts: RLE string or list of run lengths}"
+    if not isinstance(seg, dict) or not isinstance(seg.get("size"), (list, tuple)) or len(seg["size"]) != 2:
+        raise FloseInputError(path, f"{where}segmentation is not a COCO RLE", fix)
+    h, w = (_number(path, "segmentation.size", v, where, integer=True) for v in seg["size"])
+    if not (0 < h <= 20_000 and 0 < w <= 20_000):
+        raise FloseInputError(path, f"{where}segmentation is not a COCO RLE (size {h} x {w})", fix)
+    counts = seg.get("counts")
+    try:
+        if isinstance(counts, list):
+            runs = [_number(path, "segmentation.counts", c, where, integer=True) for c in counts]
+            if any(c < 0 for c in runs) or sum(runs) != h * w:
+                raise ValueError
+            rle = mask_utils.frPyObjects({"size": [h, w], "counts": runs}, h, w)
+        elif isinstance(counts, str) and counts.isascii() and all(48 <= ord(ch) < 112 for ch in counts):
+            runs = _rle_string_runs(counts)
+            if any(c < 0 or c >= 2 ** 32 for c in runs) or sum(runs) != h * w:
+                raise ValueError
+            rle = {"size": [h, w], "counts": counts.encode("ascii")}
+        else:
+            raise ValueError
+        m = np.asarray(mask_utils.decode(rle), dtype=bool)
+    except FloseInputError:
+        raise
+    except Exception:  # noqa: BLE001 (pycocotools raises assorted types for bad RLE)
+        raise FloseInputError(path, f"{where}segmentation is not a COCO RLE", fix) from None
+    if m.shape != (h, w):
+        raise FloseInputError(path, f"{where}segmentation decodes to {m.shape}, not its size {h} x {w}", fix)
+    return m
 
 
 # --------------------------------------------------------------------------------------------- writers

@@ -135,6 +135,11 @@ def write_jpg(path: str | Path, img: np.ndarray, quality: int = 95) -> None:
     atomic_write_bytes(path, buf.getvalue())
 
 
+def _one_line(exc: BaseException) -> str:
+    """A library exception's message on one line, at most 160 characters."""
+    return (" ".join(str(exc).split()) or type(exc).__name__)[:160]
+
+
 def read_image(path: str | Path, what: str = "image") -> np.ndarray:
     from PIL import Image, UnidentifiedImageError
 
@@ -145,8 +150,9 @@ def read_image(path: str | Path, what: str = "image") -> np.ndarray:
         with Image.open(path) as im:
             im.load()
             return np.array(im)
-    except (UnidentifiedImageError, OSError) as exc:
-        raise FloseInputError(path, f"cannot read {what} ({exc})", "re-export it as PNG/JPG") from None
+    except (UnidentifiedImageError, OSError, SyntaxError, ValueError, EOFError, struct.error, zlib.error,
+            Image.DecompressionBombError, MemoryError) as exc:  # what PIL raises for corrupt files
+        raise FloseInputError(path, f"cannot read {what} ({_one_line(exc)})", "re-export it as PNG/JPG") from None
 
 
 def read_rgb(path: str | Path) -> np.ndarray:
@@ -172,9 +178,11 @@ def read_depth(path: str | Path, depth_scale: float) -> np.ndarray:
     try:
         with Image.open(path) as im:
             mode = im.mode
+            im.load()
             arr = np.array(im)
-    except OSError as exc:
-        raise FloseInputError(path, f"cannot read depth image ({exc})", "re-export it as a 16-bit PNG") from None
+    except (OSError, SyntaxError, ValueError, EOFError, struct.error, zlib.error, Image.DecompressionBombError,
+            MemoryError) as exc:  # what PIL raises for corrupt files
+        raise FloseInputError(path, f"cannot read depth image ({_one_line(exc)})", "re-export it as a 16-bit PNG") from None
     if arr.ndim != 2 or arr.dtype not in (np.uint16, np.int32, np.int16) or mode not in ("I;16", "I;16B", "I", "I;16L"):
         raise FloseInputError(path, f"depth PNG is not single-channel 16-bit (mode {mode}, dtype {arr.dtype}, shape {arr.shape})",
                               "save depth as uint16 PNG; depth_mm = png * depth_scale")

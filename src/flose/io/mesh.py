@@ -25,13 +25,29 @@ def load_mesh(path: str | Path, obj_id: int = 0) -> ObjectModel:
     try:
         mesh = trimesh.load(str(path), process=False, force="mesh")
     except Exception as exc:  # trimesh raises many types for corrupt files
-        raise FloseInputError(path, f"cannot read mesh ({type(exc).__name__}: {exc})", "export it as PLY or OBJ") from None
+        raise FloseInputError(path, f"cannot read mesh ({type(exc).__name__}: {' '.join(str(exc).split())[:160]})",
+                              "export it as PLY or OBJ") from None
     if not isinstance(mesh, trimesh.Trimesh) or len(getattr(mesh, "faces", [])) == 0:
         raise FloseInputError(path, "mesh has no faces (a point cloud?)", "export a triangle mesh; rendering and VSD need faces")
+    try:
+        return _to_model(mesh, path, obj_id)
+    except FloseInputError:
+        raise
+    except Exception as exc:  # a file trimesh read but whose arrays are inconsistent (corrupt counts, indices)
+        raise FloseInputError(path, f"corrupt mesh ({type(exc).__name__}: {' '.join(str(exc).split())[:160]})",
+                              "re-export it as PLY or OBJ") from None
+
+
+def _to_model(mesh, path: Path, obj_id: int) -> ObjectModel:
+    """A loaded trimesh -> ObjectModel (checked: finite vertices, face indices in range)."""
     V = np.asarray(mesh.vertices, dtype=np.float64)
     F = np.asarray(mesh.faces, dtype=np.int64)
+    if V.ndim != 2 or V.shape[1] != 3 or F.ndim != 2 or F.shape[1] != 3:
+        raise FloseInputError(path, f"mesh arrays have shapes {V.shape} and {F.shape}", "export a triangle mesh")
     if not np.isfinite(V).all():
         raise FloseInputError(path, "mesh has NaN/inf vertices", "clean the mesh")
+    if len(F) and (F.min() < 0 or F.max() >= len(V)):
+        raise FloseInputError(path, "mesh face indices out of range", "re-export the mesh")
     normals = None
     raw_normals = mesh.metadata.get("_ply_raw", {}).get("vertex", {}).get("data") if hasattr(mesh, "metadata") else None
     if raw_normals is not None:
