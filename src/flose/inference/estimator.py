@@ -25,7 +25,6 @@ as one batched RANSAC and ICP, and through the refinement as one batched ICP.
 from __future__ import annotations
 
 import hashlib
-import json
 import os
 import time
 from contextlib import nullcontext
@@ -35,7 +34,7 @@ from typing import Protocol
 import numpy as np
 import torch
 
-from flose.checkpoint import checkpoint_digest, load_checkpoint
+from flose.checkpoint import checkpoint_digest, load_checkpoint, read_objects
 from flose.errors import FloseInputError
 from flose.features.appearance.pca import PCAProjector
 from flose.features.appearance.query import query_features
@@ -130,8 +129,7 @@ class PoseEstimator:
         self.refiner = DenseRefiner(cfg.refine, cfg.flips, cfg.solver_params, cfg.seed) if cfg.refine else None
         self.proposer = proposer if proposer is not None else FlowProposer(self.model, cfg.steps, cfg.seed)
         self.cache_dir = Path(cache_dir) if cache_dir is not None else self._default_cache()
-        p = self.run_dir / "objects.json"
-        info = json.loads(p.read_text()) if p.is_file() else {}
+        info = read_objects(self.run_dir)
         self.trained_fingerprints = {v: int(k) for k, v in info.get("fingerprints", {}).items()}
         self._objects: dict[str, PreparedObject] = {}
 
@@ -283,14 +281,20 @@ class PoseEstimator:
         R, t = sol.model_to_camera()
         check = pick.depth_check(view)
         look = pick.appearance_check(view) if self.config.select == "depth+appearance" else float("nan")
-        if not sol.ok:
+        message = sol.message
+        ok = sol.ok and bool(np.isfinite(R).all() and np.isfinite(t).all())
+        if ok and not t[2] > 0:  # behind the camera: not a pose of a visible object
+            ok, message = False, f"the pose puts the object behind the camera (t_z = {float(t[2]):.1f} mm)"
+        if not ok:
             status = "failed"
+            if sol.ok:  # refused here: no pose, as for a solver failure
+                R, t = np.eye(3), np.zeros(3)
         elif check < self.config.low_confidence:
             status = "low_confidence"
         else:
             status = "ok"
         return PoseEstimate(
             obj_id=int(view.request.model.obj_id), R=R, t=t,
-            score=check * float(view.request.score) if sol.ok else 0.0, status=status, message=sol.message,
+            score=check * float(view.request.score) if ok else 0.0, status=status, message=message,
             inlier_ratio=float(sol.inlier_ratio), fitness=float(sol.fitness), times={}, T_mm=pick.T_mm,
             T_hat_mm=pick.T_hat_mm, key=view.request.key, check=check, appearance=look)
