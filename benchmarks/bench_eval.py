@@ -27,7 +27,7 @@ from flose.eval import metrics as M
 from flose.eval.evaluate import evaluate_results
 from flose.geometry.rigid import axis_angle_to_R
 from flose.geometry.symmetry import parse_symmetries, symmetry_transformations
-from flose.io.bop import read_results_csv
+from flose.io.results import read_results_csv
 from flose.types import Estimate
 
 REPO = Path(__file__).resolve().parents[1]

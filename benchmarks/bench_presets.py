@@ -23,7 +23,7 @@ import torch
 from flose.eval.evaluate import evaluate_results
 from flose.inference.config import InferenceConfig
 from flose.inference.estimator import PoseEstimator
-from flose.inference.runners import predict_dataset
+from flose.inference.dataset import predict_dataset
 from flose.io.bop import BopDataset
 from flose.io.files import write_json
 

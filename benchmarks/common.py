@@ -20,9 +20,10 @@ from flose.eval.metrics import mssd
 from flose.geometry.symmetry import symmetry_transformations
 from flose.inference.config import InferenceConfig
 from flose.inference.estimator import PoseEstimator
-from flose.inference.runners import image_requests
+from flose.inference.dataset import image_requests
 from flose.inference.selection import Hypothesis, ObjectView
-from flose.io.bop import BopDataset, write_results_csv
+from flose.io.bop import BopDataset
+from flose.io.results import write_results_csv
 from flose.types import Estimate
 from tests.helpers.oracles import NullProposer, OracleProposer
 

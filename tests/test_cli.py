@@ -48,7 +48,8 @@ def test_check_finds_unit_and_camera_problems(tiny, tmp_path, capsys):
 
 
 def test_evaluate_perfect_results_scores_one(tiny, tmp_path, capsys):
-    from flose.io.bop import BopDataset, write_results_csv
+    from flose.io.bop import BopDataset
+    from flose.io.results import write_results_csv
     from flose.types import Estimate
 
     ds = BopDataset(tiny)
@@ -64,7 +65,7 @@ def test_evaluate_perfect_results_scores_one(tiny, tmp_path, capsys):
     assert main(["show", "--dataset", str(tiny), "--scene", "0", "--image", "0", "--out", str(png),
                  "--results", str(csv), "--both"]) == 0
     img = np.array(Image.open(png))
-    assert img.shape == (240, 640, 3) and img.std() > 10
+    assert img.shape == (240 + 16, 640, 3) and img.std() > 10  # two labelled panels under a caption bar
 
 
 def test_user_errors_are_one_line_without_traceback(tmp_path):

@@ -21,8 +21,9 @@ import torch
 
 from flose.cli import main
 from flose.config import FloseConfig
-from flose.inference.runners import write_example
-from flose.io.bop import BopDataset, write_results_csv
+from flose.inference.example import write_example
+from flose.io.bop import BopDataset
+from flose.io.results import write_results_csv
 from flose.io.files import write_png
 from flose.synth import SynthConfig, generate_dataset
 from flose.training import train

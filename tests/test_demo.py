@@ -6,7 +6,7 @@ import pytest
 
 from flose.cli import main
 from flose.inference.estimator import DEFAULT_CHECKPOINT
-from flose.inference.runners import EXAMPLES_DIR
+from flose.inference.example import EXAMPLES_DIR
 
 
 def test_packaged_checkpoint_and_real_example_are_installed():

@@ -23,7 +23,7 @@ from flose.flow.cfm import cfm_loss, euler_sample, noise_like, sample_time
 from flose.flow.dit import DiTConfig, FlowDiT
 from flose.inference.config import InferenceConfig
 from flose.inference.estimator import PoseEstimator
-from flose.inference.runners import image_requests
+from flose.inference.dataset import image_requests
 from flose.io.bop import BopDataset
 from flose.model import FloseModel
 from flose.training import train

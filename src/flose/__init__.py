@@ -14,7 +14,7 @@ See README.md for the command line and docs/ for the method, results and layout.
 from flose.errors import FloseInputError
 from flose.inference.config import PRESETS, InferenceConfig
 from flose.inference.estimator import DEFAULT_CHECKPOINT, PoseEstimator
-from flose.inference.runners import load_example
+from flose.inference.example import load_example
 from flose.inference.types import PoseEstimate, PoseRequest
 from flose.io.bop import BopDataset, parse_camera, read_camera
 from flose.io.mesh import load_mesh

@@ -21,7 +21,8 @@ from flose.eval.metrics import mssd
 from flose.geometry.rigid import rotation_angle_deg
 from flose.inference.config import InferenceConfig
 from flose.inference.estimator import PoseEstimator
-from flose.inference.runners import EXAMPLES_DIR, predict_dataset, predict_example
+from flose.inference.dataset import predict_dataset
+from flose.inference.example import EXAMPLES_DIR, predict_example
 from flose.io.bop import BopDataset
 from flose.io.files import write_json
 from flose.io.mesh import load_mesh

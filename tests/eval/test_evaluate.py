@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 
 from tests.helpers.paths import SHARED, TEST_DATA, shared_path
-from flose.io.bop import BopDataset, read_results_csv
+from flose.io.bop import BopDataset
+from flose.io.results import read_results_csv
 from flose.io.files import read_depth
 from flose.types import Estimate
 from flose.eval.bop19 import EstimateRecord, GTRecord, PoseErrors, compute_scores

@@ -24,10 +24,12 @@ from flose.geometry.rigid import random_rotation, rotation_angle_deg
 from flose.geometry.symmetry import symmetry_transformations
 from flose.inference.config import InferenceConfig
 from flose.inference.estimator import PoseEstimator
-from flose.inference.runners import load_example, predict_dataset, predict_example, write_example
+from flose.inference.dataset import predict_dataset
+from flose.inference.example import load_example, predict_example, write_example
 from flose.inference.stages import mask_from_box
 from flose.inference.types import PoseRequest
-from flose.io.bop import BopDataset, read_results_csv
+from flose.io.bop import BopDataset
+from flose.io.results import read_results_csv
 from flose.io.files import write_json, write_png
 from flose.registration.verify import principal_axes, turned_poses
 from flose.synth import SynthConfig, generate_dataset

@@ -12,8 +12,9 @@ from flose.cli import main
 from flose.errors import FloseInputError
 from flose.inference.config import InferenceConfig
 from flose.inference.estimator import PoseEstimator
-from flose.inference.runners import merge_results, parse_shard, predict_dataset, shard_csv_path, shard_from_env
-from flose.io.bop import BopDataset, read_results_csv
+from flose.inference.dataset import merge_results, parse_shard, predict_dataset, shard_csv_path, shard_from_env
+from flose.io.bop import BopDataset
+from flose.io.results import read_results_csv
 
 
 def _est(run, data, **kw):

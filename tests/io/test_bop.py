@@ -5,7 +5,8 @@ import pytest
 from PIL import Image
 
 from tests.helpers.paths import shared_path
-from flose.io.bop import BopDataset, parse_camera, read_detections, read_results_csv, write_results_csv
+from flose.io.bop import BopDataset, parse_camera
+from flose.io.results import read_detections, read_results_csv, write_results_csv
 from flose.io.files import read_depth
 from flose.types import Estimate
 from flose.errors import FloseInputError

@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 
 from flose.errors import FloseInputError
-from flose.io.bop import BopDataset, parse_camera, read_camera, read_detections, read_results_csv
+from flose.io.bop import BopDataset, parse_camera, read_camera
+from flose.io.results import read_detections, read_results_csv
 from flose.io.files import encode_png, read_depth, read_mask, read_rgb
 from flose.io.mesh import load_mesh
 

@@ -19,7 +19,8 @@ from pathlib import Path
 import numpy as np
 
 from flose.conventions import VSD_DELTA_MM, VSD_TAUS
-from flose.io.bop import BopDataset, read_results_csv
+from flose.io.bop import BopDataset
+from flose.io.results import read_results_csv
 from flose.io.files import read_depth
 from flose.types import Estimate
 from flose.eval import bop19, metrics

@@ -114,8 +114,8 @@ class InferenceConfig:
         return s
 
     def matching_preset(self) -> str | None:
-        """The name of the preset these settings equal, or None."""
-        return next((k for k, v in PRESETS.items() if v == self), None)
+        """The name of the preset these settings equal (where they run: device, threads, aside), or None."""
+        return next((k for k, v in PRESETS.items() if v.replace(device=self.device, threads=self.threads) == self), None)
 
 
 #: The named presets. ``accurate``: the most accurate setting measured with the packaged checkpoint;

@@ -16,8 +16,6 @@ All readers raise :class:`FloseInputError` with the file and field at fault.
 
 from __future__ import annotations
 
-import csv
-import io
 import math
 from collections import defaultdict
 from dataclasses import dataclass
@@ -28,78 +26,26 @@ import numpy as np
 
 from flose.errors import FloseInputError
 from flose.geometry.symmetry import parse_symmetries
-from flose.io.files import atomic_write_bytes, read_depth, read_json, read_mask, read_rgb
+from flose.io.fields import BAD_VALUE, id_key, json_object, number, vec
+from flose.io.files import read_depth, read_json, read_mask, read_rgb
 from flose.io.mesh import load_mesh
-from flose.types import Camera, Estimate, Frame, GTInstance, ModelInfo, ObjectModel, Target
-
-RESULTS_HEADER = "scene_id,im_id,obj_id,score,R,t,time"
-
-
-# --------------------------------------------------------------------------------------------- fields
-def _vec(path, field, value, n, where=""):
-    try:
-        arr = np.asarray(value, dtype=np.float64).reshape(-1)
-    except (TypeError, ValueError):
-        raise FloseInputError(path, f"{where}{field} is not a list of numbers", f"{field} needs {n} numbers") from None
-    if arr.size != n:
-        hint = " (3x3 row-major)" if n == 9 else ""
-        raise FloseInputError(path, f"{where}{field} has {arr.size} values, expected {n}{hint}", f"write {field} as {n} numbers")
-    if not np.isfinite(arr).all():
-        raise FloseInputError(path, f"{where}{field} contains NaN/inf", "fix the values")
-    return arr
-
-
-#: What a malformed JSON value raises in int()/float()/indexing; the readers turn these into FloseInputError.
-_BAD_VALUE = (KeyError, TypeError, ValueError, AttributeError, OverflowError, IndexError)
-
-
-def _number(path, field, value, where="", integer=False):
-    """A finite number (an int when ``integer``) from a JSON value, or a one-line FloseInputError."""
-    try:
-        if isinstance(value, bool) or value is None or isinstance(value, (list, dict)):
-            raise TypeError
-        v = float(value)
-        if not math.isfinite(v):
-            raise ValueError
-        if integer:
-            if v != int(v):
-                raise ValueError
-            return int(v)
-        return v
-    except _BAD_VALUE:
-        kind = "an integer" if integer else "a finite number"
-        raise FloseInputError(path, f"{where}{field} = {str(value)[:40]!r} is not {kind}", f"write {field} as {kind}") from None
-
-
-def _id_key(path, k, what="image id") -> int:
-    """A JSON object key that must be an integer id ("0", "12")."""
-    try:
-        return int(k)
-    except _BAD_VALUE:
-        raise FloseInputError(path, f"key {str(k)[:40]!r} is not an {what}", f"keys are integer {what}s") from None
-
-
-def _object(path, data, what, fix):
-    if not isinstance(data, dict):
-        raise FloseInputError(path, f"{what} is not a JSON object ({type(data).__name__})", fix)
-    return data
-
+from flose.types import Camera, Frame, GTInstance, ModelInfo, ObjectModel, Target
 
 def parse_camera(entry: dict, path, where: str = "", width: int | None = None, height: int | None = None) -> Camera:
     """A ``scene_camera.json`` entry (or root ``camera.json``) -> Camera. K must be 3x3."""
     if not isinstance(entry, dict):
         raise FloseInputError(path, f"{where}camera entry is not an object", "see BOP scene_camera.json format")
     if "cam_K" in entry:
-        K = _vec(path, "cam_K", entry["cam_K"], 9, where).reshape(3, 3)
+        K = vec(path, "cam_K", entry["cam_K"], 9, where).reshape(3, 3)
     elif all(k in entry for k in ("fx", "fy", "cx", "cy")):
-        fx, fy, cx, cy = (_number(path, k, entry[k], where) for k in ("fx", "fy", "cx", "cy"))
+        fx, fy, cx, cy = (number(path, k, entry[k], where) for k in ("fx", "fy", "cx", "cy"))
         K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], dtype=np.float64)
     else:
         raise FloseInputError(path, f"{where}cam_K missing", "add cam_K: 9 numbers, row-major 3x3 intrinsics")
     if "depth_scale" not in entry:
         raise FloseInputError(path, f"{where}depth_scale missing",
                               "add depth_scale: depth_mm = png * depth_scale (1.0 if the PNG stores mm, 0.1 for 0.1 mm units)")
-    ds = _number(path, "depth_scale", entry["depth_scale"], where)
+    ds = number(path, "depth_scale", entry["depth_scale"], where)
     if not (ds > 0 and math.isfinite(ds)):
         raise FloseInputError(path, f"{where}depth_scale = {ds} is not positive", "depth_mm = png * depth_scale")
     if K[0, 0] <= 0 or K[1, 1] <= 0 or abs(K[2, 2] - 1) > 1e-6 or abs(K[2, 0]) + abs(K[2, 1]) + abs(K[1, 0]) > 1e-6:
@@ -107,7 +53,7 @@ def parse_camera(entry: dict, path, where: str = "", width: int | None = None, h
                               "cam_K is [fx, 0, cx, 0, fy, cy, 0, 0, 1]")
     w = entry.get("width", width) or round(2 * K[0, 2])
     h = entry.get("height", height) or round(2 * K[1, 2])
-    w, h = _number(path, "width", w, where, integer=True), _number(path, "height", h, where, integer=True)
+    w, h = number(path, "width", w, where, integer=True), number(path, "height", h, where, integer=True)
     if not (0 < w <= 100_000 and 0 < h <= 100_000):
         raise FloseInputError(path, f"{where}image size {w} x {h} is not positive (or cx, cy are off the image)",
                               "give width and height in pixels; cam_K's cx, cy inside the image")
@@ -125,7 +71,7 @@ def parse_models_info(data: dict, path) -> dict[int, ModelInfo]:
         raise FloseInputError(path, "models_info.json is not an object {obj_id: {...}}", "see BOP models_info.json")
     out = {}
     for k, e in data.items():
-        oid = _id_key(path, k, "object id")
+        oid = id_key(path, k, "object id")
         if not isinstance(e, dict) or "diameter" not in e:
             raise FloseInputError(path, f"obj {oid}: diameter missing", "run `flose check` or compute it as the max vertex distance (mm)")
         try:
@@ -134,8 +80,8 @@ def parse_models_info(data: dict, path) -> dict[int, ModelInfo]:
             raise FloseInputError(path, f"obj {oid}: diameter {e['diameter']!r} is not a number", "diameter in mm") from None
         if not (d > 0 and math.isfinite(d)):
             raise FloseInputError(path, f"obj {oid}: diameter {d} is not positive", "diameter in mm")
-        mn = np.array([_number(path, f"min_{a}", e.get(f"min_{a}", 0.0), f"obj {oid}: ") for a in "xyz"])
-        sz = np.array([_number(path, f"size_{a}", e.get(f"size_{a}", 0.0), f"obj {oid}: ") for a in "xyz"])
+        mn = np.array([number(path, f"min_{a}", e.get(f"min_{a}", 0.0), f"obj {oid}: ") for a in "xyz"])
+        sz = np.array([number(path, f"size_{a}", e.get(f"size_{a}", 0.0), f"obj {oid}: ") for a in "xyz"])
         out[oid] = ModelInfo(obj_id=oid, diameter=d, min_xyz=mn, size_xyz=sz, symmetries=parse_symmetries(e, path))
     return out
 
@@ -211,14 +157,14 @@ class BopDataset:
     @lru_cache(maxsize=64)
     def scene_cameras(self, split: str, scene_id: int) -> dict[int, Camera]:
         p = self.scene_dir(split, scene_id) / "scene_camera.json"
-        data = _object(p, read_json(p, "scene_camera.json"), "scene_camera.json", "BOP: {im_id: {cam_K, depth_scale}}")
+        data = json_object(p, read_json(p, "scene_camera.json"), "scene_camera.json", "BOP: {im_id: {cam_K, depth_scale}}")
         root_cam = None
         if (self.root / "camera.json").is_file():
-            root_cam = _object(self.root / "camera.json", read_json(self.root / "camera.json", "camera.json"),
+            root_cam = json_object(self.root / "camera.json", read_json(self.root / "camera.json", "camera.json"),
                                "camera.json", "BOP: {cx, cy, fx, fy, width, height, depth_scale}")
         out = {}
         for k, e in data.items():
-            _id_key(p, k)
+            id_key(p, k)
             wh = {}
             if root_cam is not None:
                 wh = {"width": root_cam.get("width"), "height": root_cam.get("height")}
@@ -234,15 +180,15 @@ class BopDataset:
     def scene_gt(self, split: str, scene_id: int) -> dict[int, list[GTInstance]]:
         sd = self.scene_dir(split, scene_id)
         p = sd / "scene_gt.json"
-        data = _object(p, read_json(p, "scene_gt.json"), "scene_gt.json", "BOP: {im_id: [{obj_id, cam_R_m2c, cam_t_m2c}]}")
+        data = json_object(p, read_json(p, "scene_gt.json"), "scene_gt.json", "BOP: {im_id: [{obj_id, cam_R_m2c, cam_t_m2c}]}")
         info = {}
         pi = sd / "scene_gt_info.json"
         if pi.is_file():
-            info = _object(pi, read_json(pi, "scene_gt_info.json"), "scene_gt_info.json",
+            info = json_object(pi, read_json(pi, "scene_gt_info.json"), "scene_gt_info.json",
                            "BOP: {im_id: [{bbox_obj, bbox_visib, px_count_visib, visib_fract}]}")
         out = {}
         for k, lst in data.items():
-            im = _id_key(p, k)
+            im = id_key(p, k)
             if not isinstance(lst, list):
                 raise FloseInputError(p, f"image {k}: not a list of GT instances", "BOP: {im_id: [{obj_id, cam_R_m2c, cam_t_m2c}]}")
             infos = info.get(k, info.get(str(im), []))
@@ -253,9 +199,9 @@ class BopDataset:
                 where = f"image {k} gt {gi}: "
                 if not isinstance(e, dict) or "obj_id" not in e:
                     raise FloseInputError(p, f"{where}obj_id missing", "each entry needs obj_id, cam_R_m2c, cam_t_m2c")
-                R = _vec(p, "cam_R_m2c", e.get("cam_R_m2c"), 9, where).reshape(3, 3)
-                t = _vec(p, "cam_t_m2c", e.get("cam_t_m2c"), 3, where)
-                oid = _number(p, "obj_id", e["obj_id"], where, integer=True)
+                R = vec(p, "cam_R_m2c", e.get("cam_R_m2c"), 9, where).reshape(3, 3)
+                t = vec(p, "cam_t_m2c", e.get("cam_t_m2c"), 3, where)
+                oid = number(p, "obj_id", e["obj_id"], where, integer=True)
                 gts.append(GTInstance(obj_id=oid, gt_id=gi, R=R, t=t, **_gt_info(pi, infos[gi] if gi < len(infos) else {},
                                                                              f"image {k} gt {gi}: ")))
             out[im] = gts
@@ -329,12 +275,12 @@ def _gt_info(path, e, where) -> dict:
         raise FloseInputError(path, f"{where}info entry is not an object", "BOP: {bbox_obj, bbox_visib, px_count_visib, visib_fract}")
     out = {"visib_fract": None, "px_count_visib": None, "bbox_obj": None, "bbox_visib": None}
     if e.get("visib_fract") is not None:
-        out["visib_fract"] = _number(path, "visib_fract", e["visib_fract"], where)
+        out["visib_fract"] = number(path, "visib_fract", e["visib_fract"], where)
     if e.get("px_count_visib") is not None:
-        out["px_count_visib"] = _number(path, "px_count_visib", e["px_count_visib"], where, integer=True)
+        out["px_count_visib"] = number(path, "px_count_visib", e["px_count_visib"], where, integer=True)
     for key in ("bbox_obj", "bbox_visib"):
         if e.get(key) is not None:
-            out[key] = tuple(int(v) for v in _vec(path, key, e[key], 4, where))
+            out[key] = tuple(int(v) for v in vec(path, key, e[key], 4, where))
     return out
 
 
@@ -344,188 +290,13 @@ def parse_targets(data, path) -> list[Target]:
     out = []
     for i, e in enumerate(data):
         try:
-            out.append(Target(*(_number(path, k, e[k] if k != "inst_count" else e.get(k, 1), f"entry {i}: ", integer=True)
+            out.append(Target(*(number(path, k, e[k] if k != "inst_count" else e.get(k, 1), f"entry {i}: ", integer=True)
                                 for k in ("scene_id", "im_id", "obj_id", "inst_count"))))
         except FloseInputError:
             raise
-        except _BAD_VALUE:
+        except BAD_VALUE:
             raise FloseInputError(path, f"entry {i} lacks scene_id/im_id/obj_id", "BOP: {im_id, obj_id, scene_id, inst_count}") from None
     return out
-
-
-# --------------------------------------------------------------------------------------------- results CSV
-def write_results_csv(path: str | Path, estimates: list[Estimate]) -> None:
-    """Write a BOP 2019 results CSV atomically. R row-major (9 numbers), t mm (3 numbers).
-
-    Times must be equal within an image (BOP requires one time per image); checked here.
-    """
-    _check_times(path, estimates)
-    buf = io.StringIO()
-    buf.write(RESULTS_HEADER + "\n")
-    for e in estimates:
-        R = " ".join(f"{v:.10g}" for v in np.asarray(e.R, dtype=np.float64).reshape(9))
-        t = " ".join(f"{v:.10g}" for v in np.asarray(e.t, dtype=np.float64).reshape(3))
-        buf.write(f"{e.scene_id},{e.im_id},{e.obj_id},{e.score:.10g},{R},{t},{e.time:.6g}\n")
-    atomic_write_bytes(path, buf.getvalue().encode("utf-8"))
-
-
-def _check_times(path, estimates):
-    times = {}
-    for e in estimates:
-        key = (e.scene_id, e.im_id)
-        if key in times and abs(times[key] - e.time) > 1e-9:
-            raise FloseInputError(path, f"scene {e.scene_id} image {e.im_id}: estimates have different times ({times[key]} vs {e.time})",
-                                  "BOP wants one time per image: the same value on every row of that image")
-        times[key] = e.time
-
-
-def read_results_csv(path: str | Path) -> list[Estimate]:
-    """Read and validate a BOP 2019 results CSV the way the official checker does.
-
-    Checks: the header, 7 columns per row, integer ids, finite score/time, 9 numbers in R forming a
-    rotation (orthonormal to 1e-2; BOP evaluates whatever it gets but a non-rotation is a bug), 3 in t,
-    and the same time on every row of an image.
-    """
-    path = Path(path)
-    if not path.is_file():
-        raise FloseInputError(path, "results file not found", "pass the CSV written by `flose predict`")
-    text = path.read_text(encoding="utf-8", errors="replace")
-    lines = [l for l in text.splitlines() if l.strip()]
-    if not lines:
-        raise FloseInputError(path, "results file is empty", f"the first line must be '{RESULTS_HEADER}'")
-    if lines[0].strip().replace(" ", "") != RESULTS_HEADER:
-        raise FloseInputError(path, f"line 1: header is {lines[0].strip()!r}", f"the first line must be '{RESULTS_HEADER}'")
-    out = []
-    for ln, row in enumerate(csv.reader(lines[1:]), start=2):
-        if len(row) != 7:
-            raise FloseInputError(path, f"line {ln}: {len(row)} columns, expected 7", RESULTS_HEADER)
-        try:
-            sc, im, ob = int(row[0]), int(row[1]), int(row[2])
-        except ValueError:
-            raise FloseInputError(path, f"line {ln}: scene_id/im_id/obj_id must be integers", "write ids without decimals") from None
-        try:
-            score = float(row[3])
-            R = np.array([float(v) for v in row[4].split()], dtype=np.float64)
-            t = np.array([float(v) for v in row[5].split()], dtype=np.float64)
-            time = float(row[6])
-        except ValueError:
-            raise FloseInputError(path, f"line {ln}: score, R, t or time is not numeric", "R: 9 space-separated numbers, t: 3") from None
-        if R.size != 9:
-            raise FloseInputError(path, f"line {ln}: R has {R.size} values", "R is 9 space-separated numbers, row-major")
-        if t.size != 3:
-            raise FloseInputError(path, f"line {ln}: t has {t.size} values", "t is 3 space-separated numbers in mm")
-        if not (np.isfinite(R).all() and np.isfinite(t).all() and math.isfinite(score) and math.isfinite(time)):
-            raise FloseInputError(path, f"line {ln}: NaN/inf value", "write finite numbers")
-        Rm = R.reshape(3, 3)
-        if np.abs(Rm @ Rm.T - np.eye(3)).max() > 1e-2 or np.linalg.det(Rm) < 0:
-            raise FloseInputError(path, f"line {ln}: R is not a rotation matrix", "R must be orthonormal with det +1 (row-major)")
-        out.append(Estimate(sc, im, ob, score, Rm, t, time))
-    _check_times(path, out)
-    return out
-
-
-# --------------------------------------------------------------------------------------------- detections
-@dataclass(frozen=True)
-class Detection:
-    """One 2D detection (BOP default-detections JSON). bbox: [x, y, w, h] px; mask: (H,W) bool or None."""
-
-    scene_id: int
-    im_id: int
-    obj_id: int
-    score: float
-    bbox: tuple
-    mask: np.ndarray | None
-    time: float = -1.0
-
-
-def read_detections(path: str | Path) -> dict[tuple[int, int], list[Detection]]:
-    """BOP default detections (COCO-style list with RLE ``segmentation``) -> {(scene_id, im_id): [Detection]}.
-
-    Masks are decoded with pycocotools (both compressed string and uncompressed list RLE counts).
-    """
-    from pycocotools import mask as mask_utils
-
-    path = Path(path)
-    data = read_json(path, "detections file")
-    if not isinstance(data, list):
-        raise FloseInputError(path, "detections file is not a JSON list", "BOP: [{scene_id, image_id, category_id, score, bbox, segmentation}]")
-    out: dict[tuple[int, int], list[Detection]] = defaultdict(list)
-    for i, d in enumerate(data):
-        where = f"entry {i}: "
-        if not isinstance(d, dict) or not all(k in d for k in ("scene_id", "image_id", "category_id", "bbox")):
-            raise FloseInputError(path, f"{where}needs scene_id, image_id, category_id, bbox", "BOP default detections format")
-        sc, im, ob = (_number(path, k, d[k], where, integer=True) for k in ("scene_id", "image_id", "category_id"))
-        score = _number(path, "score", d.get("score", 1.0), where)
-        tm = _number(path, "time", d.get("time", -1.0), where)
-        bbox = d["bbox"]
-        if not isinstance(bbox, (list, tuple)) or len(bbox) != 4:
-            raise FloseInputError(path, f"{where}bbox {str(bbox)[:60]} is not [x, y, w, h]", "fix or regenerate the detections file")
-        bbox = tuple(_number(path, "bbox", v, where) for v in bbox)
-        if score < 0.0:
-            raise FloseInputError(path, f"{where}score {score} is negative (score >= 0, bbox [x, y, w, h] px)",
-                                  "fix or regenerate the detections file")
-        m = None
-        seg = d.get("segmentation")
-        if seg is not None:
-            m = _decode_rle(path, seg, where, mask_utils)
-        out[(sc, im)].append(Detection(sc, im, ob, score, bbox, m, tm))
-    return dict(out)
-
-
-def _rle_string_runs(s: str) -> list[int]:
-    """The run lengths of a compressed COCO RLE string (pycocotools' rleFrString, in Python, to check them)."""
-    cnts: list[int] = []
-    p = 0
-    while p < len(s):
-        x = k = 0
-        more = 1
-        while more:
-            if p >= len(s) or k > 7:
-                raise ValueError("truncated RLE string")
-            c = ord(s[p]) - 48
-            x |= (c & 0x1F) << (5 * k)
-            more = c & 0x20
-            p += 1
-            k += 1
-            if not more and (c & 0x10):
-                x |= -1 << (5 * k)
-        if len(cnts) > 2:
-            x += cnts[-2]
-        cnts.append(x)
-    return cnts
-
-
-def _decode_rle(path, seg, where, mask_utils) -> np.ndarray:
-    """A COCO RLE ``{size: [h, w], counts: str | [int]}`` -> (h, w) bool, checked before pycocotools sees it (it
-    trusts its input: a wrong size or count list could read out of bounds or allocate without limit)."""
-    fix = "{size: [h, w], counts: RLE string or list of run lengths}"
-    if not isinstance(seg, dict) or not isinstance(seg.get("size"), (list, tuple)) or len(seg["size"]) != 2:
-        raise FloseInputError(path, f"{where}segmentation is not a COCO RLE", fix)
-    h, w = (_number(path, "segmentation.size", v, where, integer=True) for v in seg["size"])
-    if not (0 < h <= 20_000 and 0 < w <= 20_000):
-        raise FloseInputError(path, f"{where}segmentation is not a COCO RLE (size {h} x {w})", fix)
-    counts = seg.get("counts")
-    try:
-        if isinstance(counts, list):
-            runs = [_number(path, "segmentation.counts", c, where, integer=True) for c in counts]
-            if any(c < 0 for c in runs) or sum(runs) != h * w:
-                raise ValueError
-            rle = mask_utils.frPyObjects({"size": [h, w], "counts": runs}, h, w)
-        elif isinstance(counts, str) and counts.isascii() and all(48 <= ord(ch) < 112 for ch in counts):
-            runs = _rle_string_runs(counts)
-            if any(c < 0 or c >= 2 ** 32 for c in runs) or sum(runs) != h * w:
-                raise ValueError
-            rle = {"size": [h, w], "counts": counts.encode("ascii")}
-        else:
-            raise ValueError
-        m = np.asarray(mask_utils.decode(rle), dtype=bool)
-    except FloseInputError:
-        raise
-    except Exception:  # noqa: BLE001 (pycocotools raises assorted types for bad RLE)
-        raise FloseInputError(path, f"{where}segmentation is not a COCO RLE", fix) from None
-    if m.shape != (h, w):
-        raise FloseInputError(path, f"{where}segmentation decodes to {m.shape}, not its size {h} x {w}", fix)
-    return m
 
 
 # --------------------------------------------------------------------------------------------- writers

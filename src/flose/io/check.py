@@ -14,7 +14,8 @@ from pathlib import Path
 import numpy as np
 
 from flose.errors import FloseInputError
-from flose.io.bop import BopDataset, read_results_csv
+from flose.io.bop import BopDataset
+from flose.io.results import read_results_csv
 from flose.io.files import read_json, read_mask
 
 

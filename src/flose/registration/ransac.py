@@ -280,7 +280,7 @@ def _ransac_batch(pairs: list, thresholds, params: SolverParams) -> list[RansacO
         if len(act) == 0:
             break
         h0, h1 = int(drawn[act].min()), int(end[act].max())
-        na, hc = len(act), h1 - h0
+        na = len(act)
         sub = idx[act, h0:h1]  # (na, hc, 3)
         ar = bidx[:na, None, None]
         src = Pc[act][ar, sub]  # (na, hc, 3, 3)
