@@ -1,4 +1,4 @@
-"""The embedded default run (``flose demo``): no downloads, a few minutes on a 2-core CPU.
+"""The embedded default run (``flose demo``): no downloads, a few minutes on a laptop CPU.
 
 1. ``flose synth`` a small test split of the built-in objects (a seed the training data never used);
 2. estimate every target with the packaged checkpoint (GT ``mask_visib`` masks), write the BOP results CSV, score
