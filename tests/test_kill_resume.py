@@ -28,9 +28,9 @@ def _kill_when(cmd: list, ready, timeout: float = 240.0) -> None:
     try:
         while not ready():
             if proc.poll() is not None:
-                pytest.fail(f"{cmd[3]} finished before it could be interrupted (make the job longer)")
+                pytest.fail(f"{cmd[:4]} finished before it could be interrupted (make the job longer)")
             if time.time() - t0 > timeout:
-                pytest.fail(f"{cmd[3]} never reached the point to interrupt")
+                pytest.fail(f"{cmd[:4]} never reached the point to interrupt")
             time.sleep(0.05)
         proc.send_signal(signal.SIGKILL)
     finally:
@@ -81,3 +81,42 @@ def test_predict_killed_then_resumed_equals_an_uninterrupted_run(tmp_path):
     assert r.returncode in (0, 5), r.stderr
     assert _rows(out) == _rows(tmp_path / "full.csv") and len(_rows(out)) > 0
     assert not journal.exists()
+
+
+_TRAIN = """
+import sys
+from dataclasses import replace
+from flose.config import FloseConfig
+from flose.training import train
+cfg = FloseConfig.preset_config("tiny")
+cfg = replace(cfg, train=replace(cfg.train, steps_encoder=int(sys.argv[3]), steps_flow=2, checkpoint_minutes=0.0002))
+train(cfg, sys.argv[1], "train_pbr", sys.argv[2], progress=False, resume=len(sys.argv) > 4)
+"""
+
+
+@pytest.mark.slow
+def test_train_killed_then_resumed_equals_an_uninterrupted_run(tmp_path):
+    """SIGKILL while `train` writes a checkpoint every few steps; `--resume` gives the weights of an uninterrupted
+    run, bit for bit (the state file carries its own step, so weights and step count always belong together)."""
+    from safetensors.torch import load_file
+
+    data = tmp_path / "data"
+    subprocess.run(FLOSE + ["-q", "synth", "--scenes", "1", "--images-per-scene", "3", "--seed", "3", "--splits", "train_pbr",
+                            "--width", "160", "--height", "120", "--out", str(data)], env=ENV, check=True)
+    steps = "150"
+    full, part = tmp_path / "full", tmp_path / "part"
+    subprocess.run([sys.executable, "-c", _TRAIN, str(data), str(full), steps], env=ENV, check=True)
+
+    def mid_phase():
+        p = part / "train_state" / "encoder.json"
+        try:
+            return p.is_file() and 20 <= __import__("json").loads(p.read_text())["step"]
+        except ValueError:
+            return False
+
+    _kill_when([sys.executable, "-c", _TRAIN, str(data), str(part), steps], mid_phase)
+    assert not (part / "encoder.safetensors").is_file()  # killed mid-phase
+    subprocess.run([sys.executable, "-c", _TRAIN, str(data), str(part), steps, "resume"], env=ENV, check=True)
+    for name in ("encoder.safetensors", "flow.safetensors"):
+        a, b = load_file(str(full / name)), load_file(str(part / name))
+        assert a.keys() == b.keys() and all(bool((a[k] == b[k]).all()) for k in a), name

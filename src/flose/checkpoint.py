@@ -24,12 +24,13 @@ import shutil
 from pathlib import Path
 
 import torch
+from safetensors import safe_open
 from safetensors.torch import load_file, save
 from torch import nn
 
 from flose.config import FloseConfig
 from flose.errors import FloseInputError
-from flose.io.files import atomic_write_bytes
+from flose.io.files import atomic_write_bytes, write_json
 from flose.model import FloseModel
 
 #: The training phases, in order; each writes ``RUN_DIR/<phase>.safetensors``.
@@ -142,6 +143,15 @@ def load_safetensors(path: str | Path) -> dict[str, torch.Tensor]:
         raise FloseInputError(path, f"weights file is truncated or corrupt ({_one_line(exc)})", _REEXPORT) from None
 
 
+def load_safetensors_metadata(path: str | Path) -> dict[str, str]:
+    """The string metadata of a safetensors file (its header only)."""
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            return dict(f.metadata() or {})
+    except Exception as exc:  # as in load_safetensors
+        raise FloseInputError(path, f"weights file is truncated or corrupt ({_one_line(exc)})", _REEXPORT) from None
+
+
 def load_weights(module: nn.Module, tensors: dict[str, torch.Tensor], strict: bool = True, where: str = "") -> dict:
     """Load by name; shapes must match. Returns {"missing": [...], "unexpected": [...], "mismatched": [...]}."""
     own = module.state_dict()
@@ -214,11 +224,22 @@ def _check_pca(path: Path) -> None:
         raise FloseInputError(path, f"PCA basis is truncated or corrupt ({_one_line(exc)})", _REEXPORT) from None
 
 
-def export_checkpoint(run_dir: str | Path, out_dir: str | Path, half: bool = True) -> dict:
+def same_backend(trained: str, given: str, where) -> str:
+    """``given`` when it names the backend the model was trained with (only where its weights live may differ, e.g.
+    ``dinov2:/other/dir`` for ``dinov2:/old/dir``); otherwise a one-line error."""
+    if given.split(",")[0].partition(":")[0].strip() != trained.split(",")[0].partition(":")[0].strip():
+        raise FloseInputError(where, f"--appearance {given!r} is another backend than the one the model was trained "
+                              f"with ({trained!r})", "pass the same backend with the new location of its weights")
+    return given
+
+
+def export_checkpoint(run_dir: str | Path, out_dir: str | Path, half: bool = True, appearance: str | None = None) -> dict:
     """Copy what inference needs from a run directory into ``out_dir``: ``config.json``, ``objects.json``,
     ``pca.safetensors`` and the (EMA) weights, stored as float16 when ``half`` (half the size; the model
     computes in float32 after loading). Query features are not copied: the estimator rebuilds them from
-    the meshes on first use and caches them. Returns file sizes in bytes."""
+    the meshes on first use and caches them. ``appearance``: the same backend at another location (e.g. the
+    DINOv2 weights' folder on the machine the checkpoint goes to), written into the exported config.json.
+    Returns file sizes in bytes."""
     run_dir, out_dir = Path(run_dir), Path(out_dir)
     if not (run_dir / "config.json").is_file():
         raise FloseInputError(run_dir / "config.json", "not a Flose run directory (config.json missing)",
@@ -232,6 +253,11 @@ def export_checkpoint(run_dir: str | Path, out_dir: str | Path, half: bool = Tru
         if (run_dir / name).is_file():
             shutil.copyfile(run_dir / name, out_dir / name)
             sizes[name] = (out_dir / name).stat().st_size
+    if appearance is not None:
+        cfg = json.loads((run_dir / "config.json").read_text())
+        cfg["appearance"] = same_backend(cfg.get("appearance", ""), appearance, run_dir / "config.json")
+        write_json(out_dir / "config.json", cfg)
+        sizes["config.json"] = (out_dir / "config.json").stat().st_size
     for name in PHASES:
         w = load_safetensors(run_dir / f"{name}.safetensors")
         if half:

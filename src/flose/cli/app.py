@@ -23,6 +23,10 @@ app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_
                   help="Flose: 6D object pose estimation by conditional flow matching, with BOP tools.")
 QUIET = {"on": False}
 EXIT_LOW_CONFIDENCE, EXIT_FAILED, EXIT_SKIPS = 3, 4, 5
+#: --appearance of predict / export: the checkpoint's backend with its weights somewhere else.
+APPEARANCE_HELP = ("the checkpoint's appearance backend at another location, e.g. dinov2:/path/to/dinov2-giant (same "
+                   "backend; get the paper's weights once with: huggingface-cli download facebook/dinov2-giant "
+                   "--local-dir /path/to/dinov2-giant)")
 
 
 def console():

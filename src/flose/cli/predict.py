@@ -9,7 +9,7 @@ from typing import Optional
 import numpy as np
 import typer
 
-from flose.cli.app import (EXIT_FAILED, EXIT_LOW_CONFIDENCE, EXIT_SKIPS, QUIET, app, check_checkpoint, check_device,
+from flose.cli.app import (APPEARANCE_HELP, EXIT_FAILED, EXIT_LOW_CONFIDENCE, EXIT_SKIPS, QUIET, app, check_checkpoint, check_device,
                            check_out_folder, console, inference_config)
 from flose.demo import run_demo
 from flose.errors import FloseInputError
@@ -50,6 +50,7 @@ def predict(
     max_images: Optional[int] = typer.Option(None, "--max-images"),
     overlays: Optional[Path] = typer.Option(None, "--overlays", help="folder for one labelled overlay PNG per image"),
     allow_unseen: bool = typer.Option(False, "--allow-unseen", help="run on meshes the checkpoint was not trained on"),
+    appearance: Optional[str] = typer.Option(None, "--appearance", help=APPEARANCE_HELP),
     strict: bool = typer.Option(False, "--strict", help="stop at the first bad image or instance instead of skipping it"),
 ):
     """Estimate poses: a BOP split -> results CSV (`flose evaluate` scores it), or one example folder -> pose.json."""
@@ -72,7 +73,7 @@ def predict(
         check_out_folder(out, "output folder")
     if dataset is not None:
         _check_dataset_run(dataset, split, out, masks, detections, targets, max_images)
-    est = PoseEstimator(checkpoint, cfg, allow_unseen=allow_unseen)
+    est = PoseEstimator(checkpoint, cfg, allow_unseen=allow_unseen, appearance=appearance)
     name = cfg.matching_preset()
     c.print(f"checkpoint {est.run_dir}; inference {name + ' preset' if name else 'settings'}: {cfg.summary()}")
     if input_dir is not None:

@@ -7,7 +7,7 @@ from typing import Optional
 
 import typer
 
-from flose.cli.app import QUIET, app, check_device, check_out_folder, console
+from flose.cli.app import APPEARANCE_HELP, QUIET, app, check_device, check_out_folder, console
 from flose.checkpoint import export_checkpoint
 from flose.config import FloseConfig
 from flose.errors import FloseInputError
@@ -137,9 +137,10 @@ def export(
     run: Path = typer.Option(..., "--run", help="run directory of `flose train`"),
     out: Path = typer.Option(..., "--out", help="folder for the inference-only checkpoint"),
     fp32: bool = typer.Option(False, "--fp32", help="keep float32 weights (default: float16, half the size)"),
+    appearance: Optional[str] = typer.Option(None, "--appearance", help=APPEARANCE_HELP),
 ):
     """Write an inference-only checkpoint (weights, config, PCA basis, object fingerprints) from a run."""
-    sizes = export_checkpoint(run, out, half=not fp32)
+    sizes = export_checkpoint(run, out, half=not fp32, appearance=appearance)
     console().print(f"exported to {out}: " + ", ".join(f"{k} {v / 1e6:.2f} MB" for k, v in sizes.items()))
 
 

@@ -123,5 +123,5 @@ class InferenceConfig:
 PRESETS: dict[str, InferenceConfig] = {
     "accurate": InferenceConfig(),
     "paper": InferenceConfig(steps=10, hypotheses=1, points=None, select="fitness", refine=0),
-    "fast": InferenceConfig(steps=2, hypotheses=8, points=128, select="depth+appearance", refine=2),
+    "fast": InferenceConfig(steps=2, hypotheses=4, points=64, select="depth+appearance", refine=1),
 }

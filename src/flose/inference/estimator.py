@@ -34,7 +34,7 @@ from typing import Protocol
 import numpy as np
 import torch
 
-from flose.checkpoint import checkpoint_digest, load_checkpoint, read_objects
+from flose.checkpoint import checkpoint_digest, load_checkpoint, same_backend, read_objects
 from flose.errors import FloseInputError
 from flose.features.appearance.pca import PCAProjector
 from flose.features.appearance.query import query_features
@@ -93,11 +93,14 @@ class PoseEstimator:
     config: the inference settings (:class:`~flose.inference.config.InferenceConfig`; default: the ``accurate``
     preset). cache_dir: where per-object query features are cached (default: ``RUN/features`` when writable, else
     ``~/.cache/flose/features``). allow_unseen: run on meshes the checkpoint was not trained on. proposer: replaces
-    the flow sampling (diagnostics; see :class:`Proposer`).
+    the flow sampling (diagnostics; see :class:`Proposer`). appearance: the checkpoint's appearance backend at
+    another location (e.g. ``dinov2:/my/weights/dinov2-giant`` for a model trained with ``dinov2:/their/dir``); it
+    must name the same backend.
     """
 
     def __init__(self, checkpoint: str | Path | None = None, config: InferenceConfig | None = None, *,
-                 cache_dir: str | Path | None = None, allow_unseen: bool = False, proposer: Proposer | None = None):
+                 cache_dir: str | Path | None = None, allow_unseen: bool = False, proposer: Proposer | None = None,
+                 appearance: str | None = None):
         cfg = config if config is not None else InferenceConfig()
         if not isinstance(cfg, InferenceConfig):
             raise TypeError(f"config must be an InferenceConfig, got {type(cfg).__name__}")
@@ -120,7 +123,9 @@ class PoseEstimator:
         self.allow_unseen = allow_unseen
         self.backend = self.pca = None
         if self.cfg.use_appearance:
-            self.backend = make_backend(self.cfg.appearance)
+            spec = self.cfg.appearance if appearance is None else same_backend(self.cfg.appearance, appearance,
+                                                                               self.run_dir / "config.json")
+            self.backend = make_backend(spec)
             self.pca = PCAProjector.load(self.run_dir / "pca.safetensors")
         elif cfg.select == "depth+appearance":
             raise FloseInputError(self.run_dir / "config.json", "select='depth+appearance' needs appearance features, "

@@ -22,7 +22,7 @@ import torch
 from torch import nn
 from torch.nn.parallel import DistributedDataParallel as DDP
 
-from flose.checkpoint import load_safetensors, load_weights, save_safetensors
+from flose.checkpoint import load_safetensors, load_safetensors_metadata, load_weights, save_safetensors
 from flose.config import FloseConfig
 from flose.errors import FloseInputError
 from flose.features.overlap.losses import match_recall, overlap_f1
@@ -146,16 +146,21 @@ class Trainer:
         tensors.update({f"ema.{k}": v for k, v in self.ema.items()})
         ot, om = _flatten_optimizer(self.opt)
         tensors.update(ot)
-        save_safetensors(self.state_path, tensors)
-        write_json(self.state_path.with_suffix(".json"), {"phase": self.phase, "step": self.step, "elapsed_s": self.elapsed,
-                                                          "total_steps": self.total, "progress": self.done_fraction(),
-                                                          "optimizer": om})
+        meta = {"phase": self.phase, "step": self.step, "elapsed_s": self.elapsed, "total_steps": self.total,
+                "progress": self.done_fraction(), "optimizer": om}
+        # the state's own metadata carries its step: one atomic file, so a kill between this write and the .json
+        # (kept for people and the "phase done" check) cannot pair weights of one step with the count of another
+        save_safetensors(self.state_path, tensors, {"train_state": json.dumps(meta)})
+        write_json(self.state_path.with_suffix(".json"), meta)
 
     def load_checkpoint(self) -> bool:
         js = self.state_path.with_suffix(".json")
-        if not (js.is_file() and self.state_path.is_file()):
+        if not self.state_path.is_file():
             return False
-        meta = json.loads(js.read_text())
+        own = load_safetensors_metadata(self.state_path).get("train_state")
+        if own is None and not js.is_file():
+            return False
+        meta = json.loads(own) if own is not None else json.loads(js.read_text())
         d = load_safetensors(self.state_path)
         load_weights(self.trainable, {k[6:]: v for k, v in d.items() if k.startswith("model.")}, where=str(self.state_path))
         self.ema = {k[4:]: v.float().clone() for k, v in d.items() if k.startswith("ema.")}
