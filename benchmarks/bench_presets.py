@@ -26,6 +26,7 @@ from flose.inference.estimator import PoseEstimator
 from flose.inference.dataset import predict_dataset
 from flose.io.bop import BopDataset
 from flose.io.files import write_json
+from tests.helpers.oracles import NullProposer
 
 THRESHOLDS = (0.3, 0.4, 0.5, 0.6, 0.7)
 
@@ -73,6 +74,8 @@ def main() -> None:
     ap.add_argument("--dataset", action="append", required=True, type=Path)
     ap.add_argument("--presets", default="accurate,paper,fast")
     ap.add_argument("--candidate", action="append", default=[], help="base=PRESET,field=value,... (base: accurate)")
+    ap.add_argument("--proposals", default="flow", help="comma list: flow | null (T turned by a random rotation: the "
+                    "flow's margin over it is what it learned; tests/helpers/oracles.py)")
     ap.add_argument("--checkpoint", type=Path, default=None)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--out", type=Path, required=True)
@@ -84,11 +87,12 @@ def main() -> None:
         base = kw.pop("base", "accurate")
         settings.append((c, InferenceConfig.preset(base, threads=a.threads, **kw)))
     results = {"threads": a.threads, "datasets": [str(d) for d in a.dataset], "settings": []}
-    for name, cfg in settings:
-        est = PoseEstimator(a.checkpoint, cfg)
-        row = {"name": name, "config": cfg.to_dict(), "datasets": {}}
+    runs = [(f"{n}+{kind}" if kind != "flow" else n, cfg, kind) for n, cfg in settings for kind in a.proposals.split(",")]
+    for name, cfg, kind in runs:
+        est = PoseEstimator(a.checkpoint, cfg, proposer=NullProposer(cfg.seed) if kind == "null" else None)
+        row = {"name": name, "proposals": kind, "config": cfg.to_dict(), "datasets": {}}
         for d in a.dataset:
-            out_csv = a.out.parent / f"{a.out.stem}_{name.replace('=', '').replace(',', '_')}_{d.name}.csv"
+            out_csv = a.out.parent / f"{a.out.stem}_{name.replace('=', '').replace(',', '_').replace('+', '_')}_{d.name}.csv"
             t0 = time.perf_counter()
             s = predict_dataset(est, d, "test", out_csv, resume=False, progress=False)
             sc = evaluate_results(d, "test", out_csv, progress=False, return_details=True)
