@@ -33,8 +33,6 @@ from flose.samples import QuerySet, TargetCloud
 
 #: Observed points (inside the mask, evenly strided) the appearance agreement averages over.
 APPEARANCE_POINTS = 1024
-#: Target points (inside the mask) of the dense refinement. How it was chosen: docs/inference.md#refinement-points.
-REFINE_POINTS = 1024
 #: Dense refinement starts near a solution, so point-to-plane ICP converges in tens of iterations; the cap ends
 #: turned hypotheses that lead nowhere. How 50 was chosen: docs/inference.md#refinement-icp-cap.
 REFINE_ICP = {"icp_mode": "point_to_plane", "icp_iterations": 50}
@@ -180,18 +178,19 @@ def make_selector(name: str) -> Selector:
 
 class DenseRefiner:
     """Refines the ``top`` best hypotheses of every object (and, with ``flips``, each turned by 180 degrees about
-    the model's three principal axes) by one batched point-to-plane ICP of :data:`REFINE_POINTS` dense mask points,
-    then chooses again with the selector."""
+    the model's three principal axes) by one batched point-to-plane ICP of ``points`` dense mask points (how 1024
+    was chosen: docs/inference.md#refinement-points), then chooses again with the selector."""
 
-    def __init__(self, top: int, flips: bool, params: SolverParams, seed: int):
+    def __init__(self, top: int, flips: bool, params: SolverParams, seed: int, points: int = 1024):
         self.top, self.flips, self.params, self.seed = int(top), bool(flips), params, int(seed)
+        self.points = int(points)
 
     def _dense_points(self, view: ObjectView) -> np.ndarray:
         tc = view.cloud
         inside = tc.inside()
         P = tc.points[inside] if inside.sum() >= 16 else tc.points
-        if len(P) > REFINE_POINTS:
-            P = P[np.random.default_rng([self.seed, view.index]).choice(len(P), REFINE_POINTS, replace=False)]
+        if len(P) > self.points:
+            P = P[np.random.default_rng([self.seed, view.index]).choice(len(P), self.points, replace=False)]
         return P
 
     def refine(self, selector: Selector, views: Sequence[ObjectView], hyps: Sequence[Sequence[Hypothesis]]) -> list[Hypothesis]:
