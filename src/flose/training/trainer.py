@@ -121,6 +121,10 @@ class Trainer:
             model.encoder.eval()
         self.module = _PhaseModule(model, phase)
         if self.world > 1:
+            if device.type == "cuda":
+                # the encoder's BatchNorm layers see one rank's micro-batch; synchronised, their statistics are the
+                # global batch's (torch's SyncBatchNorm is CUDA-only; CPU/gloo runs keep per-rank statistics)
+                self.module = nn.SyncBatchNorm.convert_sync_batchnorm(self.module)
             self.module = DDP(self.module, device_ids=[device.index] if device.type == "cuda" else None)
         lr = tc.lr_encoder if phase == "encoder" else tc.lr_flow
         self.opt = torch.optim.AdamW([p for p in trainable.parameters()], lr=lr, weight_decay=tc.weight_decay)
