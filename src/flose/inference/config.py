@@ -127,5 +127,5 @@ class InferenceConfig:
 PRESETS: dict[str, InferenceConfig] = {
     "accurate": InferenceConfig(),
     "paper": InferenceConfig(steps=10, hypotheses=1, points=None, select="fitness", refine=0),
-    "fast": InferenceConfig(steps=2, hypotheses=4, points=64, select="depth+appearance", refine=1),
+    "fast": InferenceConfig(steps=2, hypotheses=8, points=64, select="depth+appearance", refine=2, refine_points=256),
 }
