@@ -16,7 +16,8 @@ from flose.io.bop import BopDataset
 from flose.io.results import read_results_csv
 from flose.io.files import read_depth
 from flose.types import Estimate
-from flose.eval.bop19 import EstimateRecord, GTRecord, PoseErrors, compute_scores
+from flose.eval.bop19 import EstimateRecord, GTRecord, compute_scores
+from flose.eval.pose_errors import PoseErrors
 from flose.eval.evaluate import BOP_RENDER_PIXEL_OFFSET, evaluate_results
 from flose.geometry.camera import sphere_bbox
 from flose.geometry.render import Renderer

@@ -22,16 +22,8 @@ from flose.conventions import MSSD_CORRECT_TH, VSD_DELTA_MM, VSD_TAUS
 from flose.types import Estimate, Symmetries, Target
 from flose.errors import FloseInputError
 from flose.eval import metrics as M
-from flose.eval.bop19 import (
-    EstimateRecord,
-    GTRecord,
-    PoseErrors,
-    calc_pose_errors,
-    calc_pose_errors_batch,
-    compute_scores,
-    select_top_estimates,
-    valid_gts,
-)
+from flose.eval.bop19 import EstimateRecord, GTRecord, compute_scores, select_top_estimates, valid_gts
+from flose.eval.pose_errors import PoseErrors, calc_pose_errors, calc_pose_errors_batch
 from flose.geometry.symmetry import parse_symmetries, symmetries_to_json, symmetry_transformations
 from tests.helpers.paths import SHARED, TEST_DATA
 

@@ -16,7 +16,8 @@ from flose.flow.cfm import (
     sample_time,
     velocity_target,
 )
-from flose.flow.dit import Attention, DiTConfig, FlowCondition, FlowDiT
+from flose.flow.dit import DiTConfig, FlowCondition, FlowDiT
+from flose.flow.layers import Attention
 from flose.flow.encoding import (
     COND_DIM,
     XI_DIM,

@@ -1,7 +1,7 @@
 """BOP 2019 scoring: matching of estimates to GT, recalls, AR_VSD / AR_MSSD / AR_MSPD / AR.
 
-Pure aggregation over plain records (no file I/O). One module on purpose: it follows the toolkit's chain of
-scripts step by step, so it can be read side by side with them. The semantics are those of the BOP toolkit
+Pure aggregation over plain records (no file I/O); the errors themselves come from :mod:`flose.eval.pose_errors`.
+The semantics are those of the BOP toolkit
 (``scripts/eval_bop19_pose.py`` -> ``eval_calc_errors.py`` -> ``eval_calc_scores.py`` ->
 ``pose_matching.match_poses_scene`` -> ``score.calc_localization_scores``), localisation mode:
 
@@ -51,11 +51,10 @@ from flose.conventions import (
     MSPD_REFERENCE_WIDTH,
     MSSD_CORRECT_TH,
     VSD_CORRECT_TH,
-    VSD_DELTA_MM,
     VSD_TAUS,
 )
 from flose.types import Target
-from flose.eval import metrics
+from flose.eval.pose_errors import PoseErrors
 
 __all__ = [
     "GTRecord",
@@ -65,8 +64,6 @@ __all__ = [
     "valid_gts",
     "match_estimates",
     "localization_recall",
-    "calc_pose_errors",
-    "calc_pose_errors_batch",
     "compute_scores",
 ]
 
@@ -87,20 +84,6 @@ class GTRecord:
     gt_id: int
     obj_id: int
     visib_fract: float
-
-
-@dataclass(frozen=True)
-class PoseErrors:
-    """Raw (not normalised) errors of one estimate w.r.t. one GT, as BOP stores them.
-
-    mssd: mm (+inf under the sphere shortcut). mspd: px of the test image.
-    vsd: one value per tau (in the order of the taus used by :func:`compute_scores`).
-    A value may be None if that error type is not evaluated (the type then scores 0 recall).
-    """
-
-    mssd: float | None
-    mspd: float | None
-    vsd: tuple[float, ...] | None
 
 
 @dataclass(frozen=True)
@@ -267,84 +250,6 @@ def localization_recall(matched: Mapping, valid: Mapping, gt_obj: Mapping, n_top
     recall = 0.0 if tars == 0 else tps / float(tars)
     obj_recalls = {o: (0.0 if n == 0 else obj_tps[o] / float(n)) for o, n in obj_tars.items()}
     return recall, obj_recalls, dict(obj_tars)
-
-
-# ----------------------------------------------------------------------------------------------
-# Errors with the eval_calc_errors shortcuts
-# ----------------------------------------------------------------------------------------------
-def calc_pose_errors(
-    R_est,
-    t_est,
-    R_gt,
-    t_gt,
-    *,
-    pts: np.ndarray,
-    Rs: np.ndarray,
-    ts: np.ndarray,
-    K,
-    diameter: float,
-    depth_test: np.ndarray | None = None,
-    render_depth: Callable | None = None,
-    delta: float = VSD_DELTA_MM,
-    taus: Sequence[float] = VSD_TAUS,
-) -> PoseErrors:
-    """Raw BOP 2019 errors of one estimate w.r.t. one GT, with the ``eval_calc_errors`` shortcuts.
-
-    pts (V, 3) mm, Rs/ts from :func:`flose.geometry.symmetry.symmetry_transformations`, K (3, 3),
-    diameter mm. VSD needs ``depth_test`` (H, W) mm and ``render_depth`` (see
-    :func:`flose.eval.metrics.vsd`); without them ``vsd`` is None.
-    """
-    e = calc_pose_errors_batch(
-        np.asarray(R_est, dtype=np.float64)[None], np.asarray(t_est, dtype=np.float64).reshape(1, 3),
-        R_gt, t_gt, pts=pts, Rs=Rs, ts=ts, K=K, diameter=diameter, depth_test=depth_test,
-        render_depth=render_depth, delta=delta, taus=taus,
-    )
-    return e[0]
-
-
-def calc_pose_errors_batch(
-    R_est,
-    t_est,
-    R_gt,
-    t_gt,
-    *,
-    pts: np.ndarray,
-    Rs: np.ndarray,
-    ts: np.ndarray,
-    K,
-    diameter: float,
-    depth_test: np.ndarray | None = None,
-    render_depth: Callable | None = None,
-    delta: float = VSD_DELTA_MM,
-    taus: Sequence[float] = VSD_TAUS,
-    support_pts: np.ndarray | None = None,
-) -> list[PoseErrors]:
-    """:func:`calc_pose_errors` for B estimates (R_est (B, 3, 3), t_est (B, 3)) against one GT
-    (R_gt (3, 3), t_gt (3,)). Returns B :class:`PoseErrors`."""
-    Re = np.asarray(R_est, dtype=np.float64).reshape(-1, 3, 3)
-    te = np.asarray(t_est, dtype=np.float64).reshape(-1, 3)
-    Rg = np.asarray(R_gt, dtype=np.float64).reshape(3, 3)
-    tg = np.asarray(t_gt, dtype=np.float64).reshape(3)
-    B = len(Re)
-    if support_pts is None:
-        support_pts = metrics.mssd_support_points(pts)
-
-    over = np.array([metrics.spheres_overlap(diameter, te[b], tg) for b in range(B)], dtype=bool)
-    mssd = np.full(B, np.inf)
-    if over.any():
-        mssd[over] = metrics.mssd_batch(Re[over], te[over], Rg, tg, pts, Rs, ts, support_pts=support_pts)
-    mspd = metrics.mspd_batch(Re, te, Rg, tg, K, pts, Rs, ts)
-
-    out = []
-    for b in range(B):
-        vsd = None
-        if depth_test is not None and render_depth is not None:
-            if not metrics.sphere_projections_overlap(0.5 * diameter, te[b], tg):
-                vsd = tuple([1.0] * len(taus))
-            else:
-                vsd = tuple(metrics.vsd(Re[b], te[b], Rg, tg, depth_test, K, delta, taus, diameter, render_depth))
-        out.append(PoseErrors(mssd=float(mssd[b]), mspd=float(mspd[b]), vsd=vsd))
-    return out
 
 
 # ----------------------------------------------------------------------------------------------

@@ -24,6 +24,7 @@ from flose.io.results import read_results_csv
 from flose.io.files import read_depth
 from flose.types import Estimate
 from flose.eval import bop19, metrics
+from flose.eval.pose_errors import calc_pose_errors_batch
 from flose.errors import FloseInputError
 from flose.geometry.camera import sphere_bbox
 from flose.geometry.render import Renderer
@@ -177,7 +178,7 @@ def evaluate_results(
                 if g.obj_id != o:
                     continue
                 rd = _DepthRenderer(renderer, o, cam.K, W, H, od["radius"]) if vsd else None
-                pes = bop19.calc_pose_errors_batch(
+                pes = calc_pose_errors_batch(
                     Re, te, g.R, g.t, pts=od["pts"], Rs=od["Rs"], ts=od["ts"], K=cam.K, diameter=od["diameter"],
                     depth_test=depth, render_depth=rd, delta=VSD_DELTA_MM, taus=VSD_TAUS, support_pts=od["support"])
                 for i, pe in enumerate(pes):

@@ -1,7 +1,7 @@
 """Psi: the flow model, a point-cloud Diffusion Transformer (DiT) in the style of Rectified Point Flow.
 
-One module on purpose: the config, the attention variants, the block and the model are one architecture whose
-parts are only meaningful together (as RPF's ``point_cloud_dit.py``), and the diagram below describes all of it.
+The config, the block and the model; the attention, feed-forward and embedding layers are in
+:mod:`flose.flow.layers`.
 
 Architecture (paper "Conditional flow matching"; RPF's ``PointCloudDiT`` for the sizes)::
 
@@ -58,8 +58,6 @@ API -- the two ways to call the model
 
 from __future__ import annotations
 
-import math
-from contextlib import nullcontext
 from dataclasses import dataclass, replace
 from typing import Callable
 
@@ -68,8 +66,10 @@ import torch.nn.functional as Fn
 from torch import Tensor, nn
 from torch.utils.checkpoint import checkpoint
 
-from .encoding import PositionalEncoder, make_flag
+from flose.flow.encoding import PositionalEncoder, make_flag
 from flose.flow.cfm import output_to_velocity
+from flose.flow.layers import (GEGLU, Attention, GlobalAttention, PartwiseAttention, layer_norm32, modulate, no_autocast,
+                               timestep_embedding)
 
 __all__ = ["DiTConfig", "FlowCondition", "FlowDiT", "PartwiseAttention", "GlobalAttention",
            "Attention", "timestep_embedding"]
@@ -137,128 +137,6 @@ class DiTConfig:
         return tuple(self.head_hidden) if self.head_hidden is not None else (self.width, self.width // 2)
 
 
-# --------------------------------------------------------------------------------------------------
-# building blocks
-# --------------------------------------------------------------------------------------------------
-
-
-def timestep_embedding(t: Tensor, dim: int, max_period: float = 10000.0) -> Tensor:
-    """Sinusoidal embedding ``(B,) -> (B, dim)`` as ``[cos(t w_i) | sin(t w_i)]``, float32."""
-    half = dim // 2
-    w = torch.exp(-math.log(max_period) * torch.arange(half, device=t.device, dtype=torch.float32) / half)
-    ang = t.float()[:, None] * w[None]
-    emb = torch.cat((torch.cos(ang), torch.sin(ang)), dim=-1)
-    if dim % 2:
-        emb = Fn.pad(emb, (0, 1))
-    return emb
-
-
-def _no_autocast(device_type: str):
-    # devices without autocast (e.g. ``meta``, used by the device tests) have nothing to switch off
-    if not torch.amp.is_autocast_available(device_type):
-        return nullcontext()
-    return torch.autocast(device_type=device_type, enabled=False)
-
-
-def _layer_norm32(x: Tensor, eps: float = 1e-6) -> Tensor:
-    """Affine-free LayerNorm in float32 whatever autocast says."""
-    with _no_autocast(x.device.type):
-        x = x.float()
-        return Fn.layer_norm(x, (x.shape[-1],), eps=eps)
-
-
-def _modulate(x: Tensor, shift: Tensor, scale: Tensor) -> Tensor:
-    return x * (1 + scale.unsqueeze(1)) + shift.unsqueeze(1)
-
-
-class HeadNorm(nn.Module):
-    """QK-norm over the last (head) axis, float32 internally, output in the dtype of the input.
-
-    ``kind="rms"``: ``x / rms(x) * g`` (g of size head_dim, shared by the heads); ``"layer"``: LayerNorm.
-    """
-
-    def __init__(self, head_dim: int, kind: str = "rms", eps: float = 1e-6):
-        super().__init__()
-        self.kind, self.eps = kind, eps
-        self.weight = nn.Parameter(torch.ones(head_dim)) if kind != "none" else None
-
-    def forward(self, x: Tensor) -> Tensor:
-        if self.kind == "none":
-            return x
-        xf = x.float()
-        if self.kind == "rms":
-            y = xf * torch.rsqrt(xf.pow(2).mean(-1, keepdim=True) + self.eps)
-        else:
-            y = Fn.layer_norm(xf, (xf.shape[-1],), eps=self.eps)
-        return (y * self.weight.float()).to(x.dtype)
-
-
-class Attention(nn.Module):
-    """Multi-head self-attention with QK-norm over ``(B, M, D)``.
-
-    ``mode="global"``: every point attends to all ``M`` points of its sample.
-    ``mode="part"``: rows ``[:n_query]`` attend only among themselves, rows ``[n_query:]`` likewise.
-    """
-
-    def __init__(self, dim: int, heads: int, mode: str, qk_norm: str = "rms", dropout: float = 0.0):
-        super().__init__()
-        if mode not in ("part", "global"):
-            raise ValueError(mode)
-        self.mode, self.heads, self.head_dim, self.dropout = mode, heads, dim // heads, dropout
-        self.qkv = nn.Linear(dim, 3 * dim, bias=False)
-        self.q_norm = HeadNorm(self.head_dim, qk_norm)
-        self.k_norm = HeadNorm(self.head_dim, qk_norm)
-        self.out = nn.Linear(dim, dim)
-
-    def _attend(self, qkv: Tensor) -> Tensor:
-        """``qkv (b, L, 3, H, hd) -> (b, L, H*hd)``."""
-        b, L = qkv.shape[:2]
-        q, k, v = qkv.permute(2, 0, 3, 1, 4).unbind(0)  # (b, H, L, hd) each
-        q, k = self.q_norm(q).to(v.dtype), self.k_norm(k).to(v.dtype)
-        o = Fn.scaled_dot_product_attention(q, k, v, dropout_p=self.dropout if self.training else 0.0)
-        return o.transpose(1, 2).reshape(b, L, -1)
-
-    def forward(self, x: Tensor, n_query: int | None = None) -> Tensor:
-        B, M, D = x.shape
-        qkv = self.qkv(x).view(B, M, 3, self.heads, self.head_dim)
-        if self.mode == "global":
-            o = self._attend(qkv)
-        else:
-            if n_query is None or not 0 < n_query < M:
-                raise ValueError(f"part attention needs 0 < n_query < M, got n_query={n_query}, M={M}")
-            if 2 * n_query == M:  # (B, 2N, .) -> (2B, N, .): sample b, part p is row 2b + p
-                o = self._attend(qkv.reshape(2 * B, n_query, 3, self.heads, self.head_dim))
-                o = o.reshape(B, M, -1)
-            else:
-                o = torch.cat((self._attend(qkv[:, :n_query]), self._attend(qkv[:, n_query:])), dim=1)
-        return self.out(o)
-
-
-def PartwiseAttention(dim: int, heads: int, qk_norm: str = "rms", dropout: float = 0.0) -> Attention:
-    """Attention within Q and within T separately (see :class:`Attention`)."""
-    return Attention(dim, heads, "part", qk_norm, dropout)
-
-
-def GlobalAttention(dim: int, heads: int, qk_norm: str = "rms", dropout: float = 0.0) -> Attention:
-    """Attention over all points of a sample (see :class:`Attention`)."""
-    return Attention(dim, heads, "global", qk_norm, dropout)
-
-
-class GEGLU(nn.Module):
-    """Feed-forward ``D -> 2*hidden -> (a * gelu(g)) -> D`` (diffusers' ``FeedForward(geglu)`` shape)."""
-
-    def __init__(self, dim: int, mult: int = 4, dropout: float = 0.0):
-        super().__init__()
-        hidden = dim * mult
-        self.proj = nn.Linear(dim, 2 * hidden)
-        self.drop = nn.Dropout(dropout)
-        self.out = nn.Linear(hidden, dim)
-
-    def forward(self, x: Tensor) -> Tensor:
-        a, g = self.proj(x).chunk(2, dim=-1)
-        return self.out(self.drop(a * Fn.gelu(g)))
-
-
 class DiTBlock(nn.Module):
     """Part-wise attention, global attention, GEGLU FF; each pre-LN with adaLN-Zero (shift, scale, gate)."""
 
@@ -273,9 +151,9 @@ class DiTBlock(nn.Module):
     def forward(self, h: Tensor, mod: Tensor, n_query: int) -> Tensor:
         """``h (B, M, D)`` float32, ``mod (B, 9D)`` float32 = ``ada(SiLU(c))``."""
         s1, c1, g1, s2, c2, g2, s3, c3, g3 = mod.chunk(9, dim=-1)
-        h = h + g1.unsqueeze(1) * self.part_attn(_modulate(_layer_norm32(h), s1, c1), n_query).float()
-        h = h + g2.unsqueeze(1) * self.global_attn(_modulate(_layer_norm32(h), s2, c2)).float()
-        h = h + g3.unsqueeze(1) * self.ff(_modulate(_layer_norm32(h), s3, c3)).float()
+        h = h + g1.unsqueeze(1) * self.part_attn(modulate(layer_norm32(h), s1, c1), n_query).float()
+        h = h + g2.unsqueeze(1) * self.global_attn(modulate(layer_norm32(h), s2, c2)).float()
+        h = h + g3.unsqueeze(1) * self.ff(modulate(layer_norm32(h), s3, c3)).float()
         return h
 
 
@@ -445,7 +323,7 @@ class FlowDiT(nn.Module):
             h = self.in_proj(C).float() + self.part_embed(self._part_ids(B, M, n_query, C.device)).float()
 
         dev = x_t.device.type
-        with _no_autocast(dev):
+        with no_autocast(dev):
             tt = self._time(t, B, x_t.device)
             c = Fn.silu(self.t_mlp(timestep_embedding(tt * self.config.time_scale, self.config.time_freq_dim)))
             mods = [blk.ada(c) for blk in self.blocks]
@@ -457,8 +335,8 @@ class FlowDiT(nn.Module):
             else:
                 h = blk(h, mod, n_query)
 
-        with _no_autocast(dev):
-            return self.head(_modulate(_layer_norm32(h), shift, scale))
+        with no_autocast(dev):
+            return self.head(modulate(layer_norm32(h), shift, scale))
 
     def velocity_fn(self, cond: FlowCondition) -> Callable[[Tensor, Tensor], Tensor]:
         """``model_fn(x_t, t) -> v_hat`` bound to a prepared condition (for ``cfm_loss`` / ``euler_sample``)."""
