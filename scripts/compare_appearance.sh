@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The appearance-backend comparison of the README (benchmarks/results_appearance_backends.json): the same
+# The appearance-backend comparison of docs/training.md#appearance-backends (benchmarks/results_appearance_backends.json): the same
 # appearance-only flow (--no-overlap) trained once per backend on the encoder of a trained run, same data,
 # schedule (2000-step cosine, stopped at step 1000), seed and draws; then AR on the synthetic split and the real
 # images. Needs the encoder run of scripts/train_default_model.sh (R) and `pip install -e ".[onnx]"` for
