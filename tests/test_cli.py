@@ -93,3 +93,20 @@ def test_train_refuses_bad_settings_in_one_line(tiny, tmp_path, flag, value):
 def test_usage_errors_are_one_message_not_a_traceback():
     r = subprocess.run([sys.executable, "-m", "flose.cli", "train"], capture_output=True, text=True)
     assert r.returncode == 2 and "Missing option '--dataset'" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_a_library_value_error_is_one_line_and_debug_shows_it(monkeypatch, tmp_path, capsys):
+    """An OSError/ValueError no check caught ends as one line with exit 2; FLOSE_DEBUG=1 re-raises it."""
+    import flose.cli.data as cli_data
+
+    def boom(*a, **k):
+        raise ValueError("cannot reshape array of size 7\ninto shape (3,3)")
+
+    monkeypatch.setattr(cli_data, "check_dataset", boom)
+    monkeypatch.delenv("FLOSE_DEBUG", raising=False)
+    assert main(["check", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "Traceback" not in err and "cannot reshape array of size 7 into shape" in err
+    monkeypatch.setenv("FLOSE_DEBUG", "1")
+    with pytest.raises(ValueError):
+        main(["check", str(tmp_path)])

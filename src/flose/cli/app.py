@@ -118,8 +118,14 @@ def main(argv: list[str] | None = None) -> int:
         if isinstance(exc, abort):
             print("interrupted: rerun the same command to resume", file=sys.stderr)
             return 130
+        if os.environ.get("FLOSE_DEBUG"):
+            raise
         if isinstance(exc, OSError) and exc.filename:
             print(f"error: {exc.filename}: {exc.strerror or exc} (fix: check the path and its permissions)", file=sys.stderr)
+            return 2
+        if isinstance(exc, (OSError, ValueError)):  # from a library, on input no check above caught
+            msg = " ".join(str(exc).split()) or type(exc).__name__
+            print(f"error: {msg} (fix: check the input files and flags; FLOSE_DEBUG=1 shows the traceback)", file=sys.stderr)
             return 2
         raise
     return 0
