@@ -159,6 +159,7 @@ def child_train(phase: str, points: int, micro_batch: int, repeats: int) -> dict
 
     import torch
 
+    from benchmarks.common import train_phase
     from benchmarks.gpu_step import random_batch
     from flose.config import FloseConfig
     from flose.model import FloseModel
@@ -169,14 +170,7 @@ def child_train(phase: str, points: int, micro_batch: int, repeats: int) -> dict
     torch.manual_seed(0)
     model = FloseModel(cfg)
     batch = random_batch(cfg, micro_batch, points, torch.device("cpu"))
-    trainable = model.encoder if phase == "encoder" else model.flow
-    for p in model.parameters():
-        p.requires_grad_(False)
-    for p in trainable.parameters():
-        p.requires_grad_(True)
-    model.train()
-    if phase == "flow":
-        model.encoder.eval()
+    train_phase(model, phase)
 
     def step():
         t0 = time.perf_counter()

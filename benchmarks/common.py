@@ -181,3 +181,17 @@ class BestOfH:
     def keys(self, view: ObjectView, hyps: Sequence[Hypothesis]) -> list[tuple]:
         return [(h.pose.ok, -mssd_over_diameter(view, *h.pose.model_to_camera(), self.gt, self.syms) if h.pose.ok
                  else -np.inf) for h in hyps]
+
+
+def train_phase(model, phase: str):
+    """Set ``model`` up for one training phase as the trainer does (only that phase's network trains; the frozen
+    encoder stays in eval mode during the flow phase); returns the trainable module."""
+    trainable = model.encoder if phase == "encoder" else model.flow
+    for p in model.parameters():
+        p.requires_grad_(False)
+    for p in trainable.parameters():
+        p.requires_grad_(True)
+    model.train()
+    if phase == "flow":
+        model.encoder.eval()
+    return trainable

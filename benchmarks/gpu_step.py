@@ -22,6 +22,7 @@ import time
 import torch
 
 from flose.config import FloseConfig
+from benchmarks.common import train_phase
 from flose.model import FloseModel
 
 DINOV2_GIANT_WIDTH = 1536
@@ -50,14 +51,7 @@ def random_batch(cfg: FloseConfig, B: int, N: int, device: torch.device, seed: i
 
 
 def time_phase(model: FloseModel, batch: dict, phase: str, iters: int, amp: bool, device: torch.device) -> dict:
-    trainable = model.encoder if phase == "encoder" else model.flow
-    for p in model.parameters():
-        p.requires_grad_(False)
-    for p in trainable.parameters():
-        p.requires_grad_(True)
-    model.train()
-    if phase == "flow":
-        model.encoder.eval()
+    trainable = train_phase(model, phase)
     opt = torch.optim.AdamW(trainable.parameters(), lr=1e-5)
     cuda = device.type == "cuda"
 

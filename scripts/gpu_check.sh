@@ -36,7 +36,7 @@ run() {  # name, time limit (s), command...
   ROWS+=("$(printf '%-12s %-18s %6d s   %s' "$name" "$st" $((SECONDS - t0)) "$WORK/$name.log")")
 }
 run pytest-cuda 120 "$PY" -m pytest -p no:cacheprovider -q -m cuda tests/test_device.py
-run gpu-step 150 "$PY" benchmarks/gpu_step.py "${STEP_ARGS[@]}" --json "$WORK/gpu_step.json"
+run gpu-step 150 "$PY" -m benchmarks.gpu_step "${STEP_ARGS[@]}" --json "$WORK/gpu_step.json"
 run synth 30 "$PY" -m flose.cli --quiet synth --out "$WORK/synth" --scenes 1 --images-per-scene 2 --splits test \
     --width 320 --height 240 --overwrite
 run predict 90 "$PY" -m flose.cli predict --dataset "$WORK/synth" --split test --out "$WORK/predict.csv" \

@@ -1,12 +1,11 @@
 """Flose: 6D object pose estimation from RGB-D images by conditional flow matching, with BOP tools.
 
-The public API::
+The public API:
 
-    from flose import InferenceConfig, PoseEstimator, load_example
-
-    est = PoseEstimator(config=InferenceConfig.preset("accurate"))   # the packaged model
-    [pose] = est.estimate([load_example("lmo_can")])                 # a real LM-O image that ships with flose
-    print(pose.status, pose.R, pose.t)                               # model -> camera, t in mm
+>>> from flose import InferenceConfig, PoseEstimator, load_example
+>>> est = PoseEstimator(config=InferenceConfig.preset("accurate"))   # the packaged model
+>>> [pose] = est.estimate([load_example("lmo_can")])                 # a real LM-O image that ships with flose
+>>> print(pose.status, pose.R, pose.t)                               # model -> camera, t in mm
 
 See README.md for the command line and docs/ for the method, results and layout.
 """

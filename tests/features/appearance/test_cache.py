@@ -4,27 +4,9 @@ import os
 import stat
 
 import numpy as np
-import pytest
 
 from flose.features.appearance.query import query_features
 from flose.features.appearance.registry import make_backend
-from flose.geometry.render import Renderer
-from tests.helpers.appearance_objects import coloured_cube, surface_points
-
-
-@pytest.fixture(scope="module")
-def cube():
-    return coloured_cube()
-
-
-@pytest.fixture(scope="module")
-def cube_points(cube):
-    return surface_points(cube, 600)
-
-
-@pytest.fixture(scope="module")
-def renderer(cube):
-    return Renderer([cube])
 
 
 def test_query_cache_identical_and_not_recomputed(tmp_path, cube, cube_points, renderer):

@@ -11,24 +11,9 @@ from flose.features.appearance.pca import PCAProjector
 from flose.features.appearance.query import ViewSettings, query_features
 from flose.features.appearance.registry import make_backend
 from flose.features.appearance.target import target_features
-from flose.geometry.render import Light, Renderer
+from flose.geometry.render import Light
 from flose.geometry.rigid import random_rotation
-from tests.helpers.appearance_objects import coloured_cube, surface_points
-
-
-@pytest.fixture(scope="module")
-def cube():
-    return coloured_cube()
-
-
-@pytest.fixture(scope="module")
-def cube_points(cube):
-    return surface_points(cube, 600)
-
-
-@pytest.fixture(scope="module")
-def renderer(cube):
-    return Renderer([cube])
+from tests.helpers.appearance_objects import surface_points
 
 
 def l2n(x):
