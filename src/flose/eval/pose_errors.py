@@ -32,34 +32,12 @@ class PoseErrors:
     vsd: tuple[float, ...] | None
 
 
-def calc_pose_errors(
-    R_est,
-    t_est,
-    R_gt,
-    t_gt,
-    *,
-    pts: np.ndarray,
-    Rs: np.ndarray,
-    ts: np.ndarray,
-    K,
-    diameter: float,
-    depth_test: np.ndarray | None = None,
-    render_depth: Callable | None = None,
-    delta: float = VSD_DELTA_MM,
-    taus: Sequence[float] = VSD_TAUS,
-) -> PoseErrors:
-    """Raw BOP 2019 errors of one estimate w.r.t. one GT, with the ``eval_calc_errors`` shortcuts.
-
-    pts (V, 3) mm, Rs/ts from :func:`flose.geometry.symmetry.symmetry_transformations`, K (3, 3),
-    diameter mm. VSD needs ``depth_test`` (H, W) mm and ``render_depth`` (see
-    :func:`flose.eval.metrics.vsd`); without them ``vsd`` is None.
-    """
-    e = calc_pose_errors_batch(
-        np.asarray(R_est, dtype=np.float64)[None], np.asarray(t_est, dtype=np.float64).reshape(1, 3),
-        R_gt, t_gt, pts=pts, Rs=Rs, ts=ts, K=K, diameter=diameter, depth_test=depth_test,
-        render_depth=render_depth, delta=delta, taus=taus,
-    )
-    return e[0]
+def calc_pose_errors(R_est, t_est, R_gt, t_gt, **context) -> PoseErrors:
+    """Raw BOP 2019 errors of one estimate w.r.t. one GT, with the ``eval_calc_errors`` shortcuts: the B = 1 case of
+    :func:`calc_pose_errors_batch`, whose keyword arguments (pts, Rs, ts, K, diameter, depth_test, render_depth,
+    delta, taus) it takes."""
+    return calc_pose_errors_batch(np.asarray(R_est, dtype=np.float64)[None],
+                                  np.asarray(t_est, dtype=np.float64).reshape(1, 3), R_gt, t_gt, **context)[0]
 
 
 def calc_pose_errors_batch(
@@ -79,8 +57,13 @@ def calc_pose_errors_batch(
     taus: Sequence[float] = VSD_TAUS,
     support_pts: np.ndarray | None = None,
 ) -> list[PoseErrors]:
-    """:func:`calc_pose_errors` for B estimates (R_est (B, 3, 3), t_est (B, 3)) against one GT
-    (R_gt (3, 3), t_gt (3,)). Returns B :class:`PoseErrors`."""
+    """Raw BOP 2019 errors, with the ``eval_calc_errors`` shortcuts, of B estimates (R_est (B, 3, 3), t_est (B, 3))
+    against one GT.
+
+    pts (V, 3) mm, Rs/ts from :func:`flose.geometry.symmetry.symmetry_transformations`, K (3, 3), diameter mm. VSD
+    needs ``depth_test`` (H, W) mm and ``render_depth`` (see :func:`flose.eval.metrics.vsd`); without them ``vsd`` is
+    None. support_pts: :func:`flose.eval.metrics.mssd_support_points` of pts, when the caller has them. The GT:
+    R_gt (3, 3), t_gt (3,). Returns B :class:`PoseErrors`."""
     Re = np.asarray(R_est, dtype=np.float64).reshape(-1, 3, 3)
     te = np.asarray(t_est, dtype=np.float64).reshape(-1, 3)
     Rg = np.asarray(R_gt, dtype=np.float64).reshape(3, 3)
