@@ -107,8 +107,9 @@ class PairTally:
                 "seconds_per_start": float(np.mean(self.secs))}
 
 
-def poisson_mesh(points_mm: np.ndarray, normals: np.ndarray, obj_id: int):
-    """ObjectModel (mm) from oriented points: Open3D screened Poisson (depth 8), low-density fringe removed."""
+def poisson_mesh(points_mm: np.ndarray, normals: np.ndarray, obj_id: int, trim: float = 0.05):
+    """ObjectModel (mm) from oriented points: Open3D screened Poisson (depth 8), the ``trim`` share of vertices
+    with the lowest density (the fringe no sample supports) removed."""
     import open3d as o3d
 
     from flose.types import ObjectModel
@@ -117,7 +118,8 @@ def poisson_mesh(points_mm: np.ndarray, normals: np.ndarray, obj_id: int):
     pc.normals = o3d.utility.Vector3dVector(normals)
     mesh, dens = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(pc, depth=8)
     dens = np.asarray(dens)
-    mesh.remove_vertices_by_mask(dens < np.quantile(dens, 0.05))
+    mesh.remove_vertices_by_mask(dens < np.quantile(dens, trim))
+    mesh.remove_unreferenced_vertices()
     mesh.compute_vertex_normals()
     return ObjectModel(obj_id, np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.triangles, dtype=np.int64),
                        np.asarray(mesh.vertex_normals, dtype=np.float64))
