@@ -15,11 +15,17 @@ roll about the viewing axis and a random distance of 600-900 mm (the random rigi
 splatted into a depth image of a virtual pinhole camera (f chosen so neighbouring scan points land on
 neighbouring pixels), the mask is the closed footprint of the splats, and outside it the camera sees a background
 plane one object extent behind the centroid (the pairs keep only the object's points; without a background the
-depth check cannot tell a pose from its turn). The mesh that the pipeline samples and
-renders is an Open3D Poisson reconstruction of the 5000 model points (mm). The estimator sees only the
-depth image, the mask and that mesh. The checkpoint was never trained on the dragon or the frog (the pairs are
-test data and ship no mesh to render training views from), so this measures an instance-level model on unseen
-objects, plus the refinement stage (``--refine``) that does not depend on the flow being right.
+depth check cannot tell a pose from its turn). The estimator sees only the depth image,
+the mask and a mesh (mm):
+
+- ``--models DIR`` (the instance-level protocol): the dragon and frog meshes the checkpoint was trained on,
+  built by ``python -m benchmarks.tudl_meshes`` from the pairs' CAD point samples (``model_points.ply``: samples
+  of the objects' models, which an instance-level method may train on; the scans are never trained on). The
+  training data is ``flose synth --models DIR`` renders of those meshes; the checkpoint is a geometry-only run
+  (``flose train --no-appearance``). Commands: docs/results.md#tud-l.
+- without ``--models``: an Open3D Poisson reconstruction of each pair's own model points, a mesh the checkpoint
+  has never seen (``allow_unseen``): a model trained on other objects, plus the refinement stage (``--refine``)
+  that does not depend on the flow being right.
 """
 
 from __future__ import annotations
@@ -170,14 +176,23 @@ def run_flose(a, pairs, rng) -> list[dict]:
 
     cfg = inference_config("paper", steps=a.steps, hypotheses=a.hypotheses, select="depth", threads=1, points=a.points,
                            refine=a.refine)
-    est = make_estimator(a.checkpoint, cfg, proposals="oracle" if a.oracle else "flow", gt={}, allow_unseen=True)
+    # --models: the meshes the checkpoint was trained on (benchmarks.tudl_meshes); the estimator then refuses a mesh
+    # it does not know. Without it, every pair gets its own Poisson mesh and the checkpoint sees an unseen object.
+    est = make_estimator(a.checkpoint, cfg, proposals="oracle" if a.oracle else "flow", gt={},
+                         allow_unseen=a.models is None)
+    meshes = {}
+    if a.models is not None:
+        from flose.io.mesh import load_mesh
+
+        meshes = {o: load_mesh(a.models / f"obj_{o:06d}.ply", o) for o in (1, 2)}
     if est.cfg.use_appearance:
         raise SystemExit(f"{a.checkpoint} uses appearance features; the pairs have no RGB: pass a --no-appearance run")
     rows = []
     for k, p in enumerate(pairs):
         model, model_n, scan, diameter, R_ref, t_ref = load_pair(p)
         tally = PairTally(f"{p.parent.name}/{p.name}", scan, diameter, R_ref, t_ref)
-        mesh = poisson_mesh(model * MM_PER_UNIT, model_n, obj_id=100 + k)
+        obj = int(p.parent.name)
+        mesh = meshes[obj] if meshes else poisson_mesh(model * MM_PER_UNIT, model_n, obj_id=100 + k)
         _, nn = cKDTree(model).query(scan)
         view = model_n[nn].mean(0)  # the side the scanned surface faces: where the sensor stood
         for s in range(a.starts):
@@ -204,6 +219,8 @@ def main():
     ap.add_argument("--pairs", type=int, default=None, help="the first N pairs only (quick runs)")
     ap.add_argument("--out", type=Path, default=None)
     ap.add_argument("--checkpoint", default=None, help="--method flose: a geometry-only (--no-appearance) run")
+    ap.add_argument("--models", type=Path, default=None, help="--method flose: the models folder the checkpoint was "
+                    "trained on (python -m benchmarks.tudl_meshes --out DIR); default: a Poisson mesh per pair, unseen")
     ap.add_argument("--steps", type=int, default=2)
     ap.add_argument("--hypotheses", type=int, default=16)
     ap.add_argument("--points", type=int, default=None)

@@ -1,5 +1,5 @@
-"""SIGKILL in the middle of `flose synth` and `flose predict`, then the same command again: the result equals an
-uninterrupted run's (no half-written file survives, nothing is lost or done twice with other settings)."""
+"""SIGKILL in the middle of `flose synth`, `flose predict`, `flose train` and one rank of a torchrun `train`, then the
+same command again: the result equals an uninterrupted run's (no half-written file survives, nothing is lost or done twice with other settings)."""
 
 import csv
 import hashlib
@@ -120,3 +120,78 @@ def test_train_killed_then_resumed_equals_an_uninterrupted_run(tmp_path):
     for name in ("encoder.safetensors", "flow.safetensors"):
         a, b = load_file(str(full / name)), load_file(str(part / name))
         assert a.keys() == b.keys() and all(bool((a[k] == b[k]).all()) for k in a), name
+
+
+_TRAIN_DDP = """
+import os, sys
+from dataclasses import replace
+import torch
+from flose.config import FloseConfig
+from flose.training import train
+torch.set_num_threads(1)
+cfg = FloseConfig.preset_config("tiny")
+cfg = replace(cfg, train=replace(cfg.train, steps_encoder=int(sys.argv[3]), steps_flow=2, checkpoint_minutes=0.0002,
+                                 batch_size=4, micro_batch=2))
+open(os.path.join(sys.argv[2] + ".pids", os.environ["RANK"]), "w").write(str(os.getpid()))
+train(cfg, sys.argv[1], "train_pbr", sys.argv[2], progress=False, device="cpu", resume=len(sys.argv) > 4)
+"""
+
+
+@pytest.mark.slow
+def test_ddp_train_with_one_rank_killed_resumes_to_the_uninterrupted_weights(tmp_path):
+    """torchrun, 2 gloo processes: SIGKILL rank 1 mid-phase; torchrun stops the group; the same torchrun command
+    with resume gives the weights of an uninterrupted 2-process run (checkpoints are rank 0's, written atomically,
+    and carry their own step)."""
+    from safetensors.torch import load_file
+
+    data = tmp_path / "data"
+    subprocess.run(FLOSE + ["-q", "synth", "--scenes", "1", "--images-per-scene", "3", "--seed", "3", "--splits", "train_pbr",
+                            "--width", "160", "--height", "120", "--out", str(data)], env=ENV, check=True)
+    script = tmp_path / "train_ddp.py"
+    script.write_text(_TRAIN_DDP)
+    run = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--max-restarts", "0",
+           "--master-port", str(_free_port()), str(script), str(data)]
+    steps = "80"
+    full, part = tmp_path / "full", tmp_path / "part"
+    for d in (full, part):
+        Path(str(d) + ".pids").mkdir()
+    subprocess.run(run + [str(full), steps], env=ENV, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+    proc = subprocess.Popen(run + [str(part), steps], env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    state, pid1 = part / "train_state" / "encoder.json", Path(str(part) + ".pids") / "1"
+    t0 = time.time()
+    try:
+        while True:
+            try:
+                if state.is_file() and __import__("json").loads(state.read_text())["step"] >= 20 and pid1.is_file():
+                    break
+            except ValueError:
+                pass
+            if proc.poll() is not None:
+                pytest.fail("the 2-process run finished before rank 1 could be killed (make it longer)")
+            if time.time() - t0 > 240:
+                pytest.fail("the 2-process run never reached step 20")
+            time.sleep(0.05)
+        os.kill(int(pid1.read_text()), signal.SIGKILL)
+        proc.wait(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode != 0  # torchrun reports the lost rank and stops the other one
+    assert not (part / "encoder.safetensors").is_file()  # killed mid-phase
+    subprocess.run(run + [str(part), steps, "resume"], env=ENV, check=True, stdout=subprocess.DEVNULL,
+                   stderr=subprocess.DEVNULL)
+    for name in ("encoder.safetensors", "flow.safetensors"):
+        a, b = load_file(str(full / name)), load_file(str(part / name))
+        assert a.keys() == b.keys()
+        worst = max(float((a[k] - b[k]).abs().max()) for k in a)
+        assert worst == 0.0, (name, worst)
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
