@@ -79,7 +79,7 @@ def train(
     stop_at_step: Optional[int] = typer.Option(None, "--stop-at-step", help="stop the phase after this optimiser step "
                                                "(the schedule still spans --steps-*): reproduces a budget-stopped run"),
     overwrite: bool = typer.Option(False, "--overwrite", help="train into an existing run directory from scratch"),
-    device: Optional[str] = typer.Option(None, "--device", help="cpu | cuda | cuda:N (default: cuda:LOCAL_RANK when available, else cpu)"),
+    device: Optional[str] = typer.Option(None, "--device", help="cpu | cuda | cuda:N (default: cuda when available, else cpu; under torchrun cuda means cuda:LOCAL_RANK)"),
     amp: Optional[str] = typer.Option(None, "--amp", help="bf16 | fp32 | auto (bf16 on CUDA)"),
     grad_checkpoint: Optional[bool] = typer.Option(None, "--grad-checkpoint/--no-grad-checkpoint", help="recompute the flow model's activations in the backward pass (less memory)"),
 ):

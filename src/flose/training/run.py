@@ -37,6 +37,8 @@ def train(cfg: FloseConfig, dataset: str | Path, split: str, run_dir: str | Path
     world, rank, local = dist_env()
     if device is None:
         device = f"cuda:{local}" if torch.cuda.is_available() else "cpu"
+    elif device == "cuda":  # under torchrun each process takes its own GPU (cuda means cuda:LOCAL_RANK)
+        device = f"cuda:{local}"
     dev = torch.device(device)
     if world > 1 and not torch.distributed.is_initialized():
         torch.distributed.init_process_group("nccl" if dev.type == "cuda" else "gloo")
