@@ -16,7 +16,7 @@ from flose.training import train as run_train
 
 
 def _check_train_args(dataset, out, split, preset, phase, max_minutes, resume, init, steps_encoder, steps_flow,
-                      batch_size, micro_batch, threads, stop_at_step, overwrite, amp, device=None) -> None:
+                      batch_size, micro_batch, threads, stop_at_step, overwrite, amp, device=None, workers=0) -> None:
     """Every flag and file of `flose train`, before any data preparation."""
     presets = FloseConfig.preset_names()
     if preset not in presets:
@@ -24,7 +24,8 @@ def _check_train_args(dataset, out, split, preset, phase, max_minutes, resume, i
     if phase not in (None, "encoder", "flow"):
         raise FloseInputError(None, f"unknown phase {phase!r}", "use --phase encoder or --phase flow", field="--phase")
     for name, v, lo in (("--steps-encoder", steps_encoder, 0), ("--steps-flow", steps_flow, 0), ("--batch-size", batch_size, 1),
-                        ("--micro-batch", micro_batch, 1), ("--threads", threads, 1), ("--stop-at-step", stop_at_step, 1)):
+                        ("--micro-batch", micro_batch, 1), ("--threads", threads, 1), ("--stop-at-step", stop_at_step, 1),
+                        ("--workers", workers, 0)):
         if v is not None and v < lo:
             raise FloseInputError(None, f"{name} {v} is below {lo}", f"pass {name} {lo} or more", field=name)
     if max_minutes is not None and not max_minutes > 0:
@@ -81,13 +82,15 @@ def train(
     overwrite: bool = typer.Option(False, "--overwrite", help="train into an existing run directory from scratch"),
     device: Optional[str] = typer.Option(None, "--device", help="cpu | cuda | cuda:N (default: cuda:LOCAL_RANK when available, else cpu)"),
     amp: Optional[str] = typer.Option(None, "--amp", help="bf16 | fp32 | auto (bf16 on CUDA)"),
+    workers: int = typer.Option(0, "--workers", help="DataLoader worker processes (per rank) that build the training "
+                                "samples; 0 = in the training process (the same results with any number)"),
     grad_checkpoint: Optional[bool] = typer.Option(None, "--grad-checkpoint/--no-grad-checkpoint", help="recompute the flow model's activations in the backward pass (less memory)"),
 ):
     """Train the overlap encoder (phase 1) and the flow model (phase 2); one loop for CPU, GPU and torchrun DDP."""
     from dataclasses import replace
 
     _check_train_args(dataset, out, split, preset, phase, max_minutes, resume, init, steps_encoder, steps_flow,
-                      batch_size, micro_batch, threads, stop_at_step, overwrite, amp, device)
+                      batch_size, micro_batch, threads, stop_at_step, overwrite, amp, device, workers)
     if threads:
         import torch  # only to set the thread count
 
@@ -120,7 +123,7 @@ def train(
     resume_steps = {k: v for k, v in (("steps_encoder", steps_encoder), ("steps_flow", steps_flow)) if v is not None}
     rep = run_train(cfg, dataset, split, out, phase=phase, max_minutes=max_minutes, resume=resume, init=init,
                     stop_at_step=stop_at_step, resume_steps=resume_steps if resume else None, device=device,
-                    progress=not QUIET["on"])
+                    progress=not QUIET["on"], workers=workers)
     c = console()
     for ph in ("encoder", "flow"):
         r = rep.get(ph)

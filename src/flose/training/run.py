@@ -22,7 +22,7 @@ from flose.training.trainer import Trainer, agree_max, dist_env
 def train(cfg: FloseConfig, dataset: str | Path, split: str, run_dir: str | Path, phase: str | None = None,
           max_minutes: float | None = None, resume: bool = False, init: str | Path | None = None,
           progress: bool = True, device: str | None = None, max_images: int | None = None,
-          stop_at_step: int | None = None, resume_steps: dict | None = None) -> dict:
+          stop_at_step: int | None = None, resume_steps: dict | None = None, workers: int = 0) -> dict:
     """Train both phases (or one) into ``run_dir``. ``max_minutes`` bounds the whole call: the encoder gets
     ``cfg.train.encoder_budget_share`` of it (after data preparation; cpu 45 %, paper 30 %), the flow the rest;
     each phase's learning-rate schedule is fitted to its minutes (``Trainer.run``), so a budget-stopped run ends
@@ -31,7 +31,10 @@ def train(cfg: FloseConfig, dataset: str | Path, split: str, run_dir: str | Path
     resume_steps: with ``resume``, new schedule lengths for the saved run, e.g. ``{"steps_flow": 3100}``
     (``flose train --resume --steps-flow N``): the run continues from its checkpoint on a cosine schedule that
     now spans N steps (longer: training goes on; shorter than done: the phase is complete). Everything else
-    comes from the run's ``config.json``."""
+    comes from the run's ``config.json``.
+
+    workers: DataLoader worker processes per rank that build the training batches (0: in this process; the
+    results are the same with any number)."""
     t_call = time.perf_counter()
     run_dir = Path(run_dir)
     world, rank, local = dist_env()
@@ -110,7 +113,7 @@ def train(cfg: FloseConfig, dataset: str | Path, split: str, run_dir: str | Path
         if max_minutes is not None:
             left = 60.0 * max_minutes - (time.perf_counter() - t_call)
             budget = max(1.0, share[ph] * agree_max(left, dev, world))
-        tr = Trainer(cfg, model, data, run_dir, ph, dev, progress=progress)
+        tr = Trainer(cfg, model, data, run_dir, ph, dev, progress=progress, workers=workers)
         done_json = tr.state_path.with_suffix(".json")
         done = json.loads(done_json.read_text()) if done_json.is_file() else {}
         if resume and done and (done["step"] >= tr.total or (done.get("progress", 0.0) >= 1.0

@@ -4,7 +4,8 @@ Two phases (paper): ``encoder`` (overlap BCE, phase 1), then ``flow`` (CFM, enco
 :class:`Trainer` owns gradient accumulation, autocast, the EMA of the weights, the learning-rate schedule,
 checkpoints (``RUN_DIR/train_state/<phase>.safetensors`` + ``.json``, written atomically), resume and the
 metrics CSV. torch's RNG is reseeded per micro-step, so resume and DDP reproduce an uninterrupted single-process
-run (the flow loss is partition-independent).
+run (the flow loss is partition-independent). ``workers`` > 0 builds the training batches in DataLoader worker
+processes (:mod:`flose.training.loader`): the same batches as in-process (``workers=0``), so the same run.
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ from flose.features.overlap.losses import match_recall, overlap_f1
 from flose.io.files import write_json
 from flose.model import FloseModel
 from flose.training.data import TrainData
+from flose.training.loader import StepBatchSampler, make_loader
 
 
 class _PhaseModule(nn.Module):
@@ -100,9 +102,11 @@ class Trainer:
     """Runs one phase: accumulation, autocast, EMA, schedule, checkpoints, resume, metrics CSV, DDP."""
 
     def __init__(self, cfg: FloseConfig, model: FloseModel, data: TrainData, run_dir: Path, phase: str,
-                 device: torch.device, progress: bool = True):
+                 device: torch.device, progress: bool = True, workers: int = 0, prefetch_factor: int = 2):
         self.cfg, self.model, self.data, self.run_dir, self.phase = cfg, model, data, Path(run_dir), phase
         self.device, self.progress = device, progress
+        self.workers, self.prefetch_factor = int(workers), int(prefetch_factor)
+        self._batches = None  # the DataLoader's iterator while ``run`` uses workers
         self.world, self.rank, self.local = dist_env()
         tc = cfg.train
         self.total = tc.steps_encoder if phase == "encoder" else tc.steps_flow
@@ -203,8 +207,7 @@ class Trainer:
         self.opt.zero_grad(set_to_none=True)
         logs: dict = {}
         for a in range(self.accum):
-            first = (a * self.world + self.rank) * tc.micro_batch
-            batch = self.data.batch(self.phase, self.step, range(first, first + tc.micro_batch), self.device)
+            batch = self._next_batch(a)
             torch.manual_seed(zlib.crc32(f"{tc.seed}/{self.phase}/{self.step}/{a}/{self.rank}".encode()))
             sync = a == self.accum - 1 or self.world == 1
             ctx = self.module.no_sync() if (self.world > 1 and not sync) else nullcontext()
@@ -233,6 +236,26 @@ class Trainer:
         logs["lr"] = self.opt.param_groups[0]["lr"]
         return logs
 
+    def _next_batch(self, a: int) -> dict:
+        """Micro-batch ``a`` of this rank at the current step: from the workers, or built here."""
+        if self._batches is None:
+            mb = self.cfg.train.micro_batch
+            first = (a * self.world + self.rank) * mb
+            return self.data.batch(self.phase, self.step, range(first, first + mb), self.device)
+        b = next(self._batches)
+        return {k: v.to(self.device, non_blocking=True) for k, v in b.items()}
+
+    def _start_workers(self):
+        """A DataLoader over this rank's micro-batches of steps ``self.step .. total - 1`` (None: workers = 0)."""
+        if self.workers <= 0:
+            return None
+        sampler = StepBatchSampler(self.phase, self.step, self.total, self.accum, self.cfg.train.micro_batch,
+                                   self.world, self.rank)
+        loader = make_loader(self.data, sampler, self.workers, self.prefetch_factor,
+                             pin_memory=self.device.type == "cuda")
+        self._batches = iter(loader)
+        return loader
+
     def val_keys(self) -> list[str]:
         """The keys :meth:`validate` returns for this phase (the metrics CSV's header: its first row has none)."""
         if self.phase == "flow":
@@ -243,7 +266,7 @@ class Trainer:
     @torch.no_grad()
     def validate(self, n: int = 64) -> dict:
         """Encoder: overlap precision/recall/F1 on held-out images; flow: the CFM loss there (fixed draws)."""
-        if not self.data.val_idx:
+        if not len(self.data.val_idx):
             return {}
         self.module.eval()
         batch = self.data.batch(self.phase, 0, range(n), self.device, val=True)
@@ -281,6 +304,7 @@ class Trainer:
         writer = None
         last: dict = {}
         stopped_by_budget = False
+        loader = self._start_workers()
         try:
             while self.step < self.total and self.done_fraction() < 1.0:
                 t0 = time.perf_counter()
@@ -318,6 +342,8 @@ class Trainer:
                 if stop_at_step is not None and self.step >= stop_at_step:
                     break
         finally:
+            self._batches = None
+            del loader  # the workers stop (a budget or --stop-at-step stop leaves prefetched batches unused)
             if bar is not None:
                 bar.close()
             if fh is not None:

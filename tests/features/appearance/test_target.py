@@ -1,10 +1,10 @@
-"""Target side: crop geometry and the background of the crop."""
+"""Target side: crop geometry, the background of the crop, several crops per backend call."""
 
 import numpy as np
 import pytest
 
 from flose.features.appearance.registry import make_backend
-from flose.features.appearance.target import crop_box, crop_image, image_to_crop, target_features
+from flose.features.appearance.target import crop_box, crop_image, image_to_crop, target_features, target_features_batch
 
 
 def test_crop_geometry():
@@ -48,3 +48,25 @@ def test_target_features_black_background():
     np.testing.assert_allclose(keep[0, :3], [0.5, -0.5, -0.5], atol=1e-6)
     # the blurred channels see white around the square when it is kept, black when masked out
     assert keep[0, 12] > black[0, 12]
+
+
+@pytest.mark.parametrize("spec,tol", [("rgb", 1e-6), ("xfeat", 1e-4)])
+def test_batched_crops_give_the_features_of_one_crop_per_call(spec, tol):
+    """target_features_batch (all objects of an image in one backend call, batch_size crops per forward pass)
+    equals target_features called once per object, to float32 rounding."""
+    kw = {"input_size": 64} if spec == "rgb" else {"input_size": 128}
+    b = make_backend(spec, **kw)
+    rng = np.random.default_rng(0)
+    H, W = 90, 120
+    rgb = rng.integers(0, 256, (H, W, 3), dtype=np.uint8)
+    vv, uu = np.mgrid[0:H, 0:W]
+    masks = [((uu - cx) ** 2 + (vv - cy) ** 2 < r ** 2) for cx, cy, r in
+             ((30, 30, 12), (90, 60, 20), (60, 45, 30), (5, 85, 10), (110, 10, 15), (60, 20, 8), (20, 60, 14),
+              (80, 25, 9), (100, 80, 11), (45, 70, 16))]  # 10 crops: more than one forward pass of batch_size 8
+    pix = [np.stack(np.nonzero(m)[::-1], 1) for m in masks]
+    batched = target_features_batch(b, rgb, masks, pix)
+    for m, p, f in zip(masks, pix, batched):
+        one = target_features(b, rgb, m, p)
+        assert f.shape == one.shape == (len(p), b.dim)
+        np.testing.assert_allclose(f, one, atol=tol, rtol=0)
+    assert target_features_batch(b, rgb, [], []) == []

@@ -17,7 +17,7 @@ from flose.errors import FloseInputError
 from flose.features.appearance.backend import AppearanceBackend
 from flose.features.appearance.registry import make_backend
 
-__all__ = ["CropBox", "crop_box", "crop_image", "image_to_crop", "target_features"]
+__all__ = ["CropBox", "crop_box", "crop_image", "image_to_crop", "target_features", "target_features_batch"]
 
 
 @dataclass(frozen=True)
@@ -79,14 +79,29 @@ def target_features(backend: AppearanceBackend | str, rgb: np.ndarray, mask: np.
     background; ``"keep"`` leaves the scene around the object, as the paper's wording ("a regular crop
     of I") suggests.  How the two compare: ``docs/notes/appearance.md``.
     """
+    return target_features_batch(backend, rgb, [mask], [pixels_uv], margin, background)[0]
+
+
+def target_features_batch(backend: AppearanceBackend | str, rgb: np.ndarray, masks: list[np.ndarray],
+                          pixels_uv: list[np.ndarray], margin: float = 1.2, background: str = "black") -> list[np.ndarray]:
+    """:func:`target_features` of several objects of one image, their crops in one ``backend.dense`` call
+    (batched by the backend, ``batch_size`` crops per forward pass): masks[i] (H, W) bool and pixels_uv[i]
+    (M_i, 2) -> a list of (M_i, G) float32, the same features as one call per object (the backends treat the
+    images of a batch independently; equal to float32 rounding, ``tests/features/test_target_batch.py``)."""
     backend = make_backend(backend)
-    mask = np.asarray(mask, dtype=bool)
+    if len(masks) != len(pixels_uv):
+        raise ValueError(f"{len(masks)} masks but {len(pixels_uv)} pixel arrays")
+    if not masks:
+        return []
     img = np.asarray(rgb)[..., :3]
-    if background == "black":
-        img = np.where(mask[..., None], img, 0).astype(np.uint8)
-    elif background != "keep":
+    if background not in ("keep", "black"):
         raise ValueError("background must be 'keep' or 'black'")
-    box = crop_box(mask, backend.input_size, margin)
-    crop = crop_image(img, box)
-    feats = backend.dense(crop[None])
-    return backend.sample(feats, image_to_crop(pixels_uv, box), 0)
+    crops, boxes = [], []
+    for mask in masks:
+        mask = np.asarray(mask, dtype=bool)
+        im = np.where(mask[..., None], img, 0).astype(np.uint8) if background == "black" else img
+        box = crop_box(mask, backend.input_size, margin)
+        crops.append(crop_image(im, box))
+        boxes.append(box)
+    feats = backend.dense(np.stack(crops))
+    return [backend.sample(feats, image_to_crop(px, box), i) for i, (px, box) in enumerate(zip(pixels_uv, boxes))]
