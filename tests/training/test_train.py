@@ -124,15 +124,18 @@ def _free_port():
         return s.getsockname()[1]
 
 
-def _ddp_worker(rank, world, port, data, run, cfg, max_minutes=None):
+def _ddp_worker(rank, world, port, data, run, cfg, max_minutes=None, workers=0):
     os.environ.update(WORLD_SIZE=str(world), RANK=str(rank), LOCAL_RANK=str(rank), MASTER_ADDR="127.0.0.1",
                       MASTER_PORT=str(port))
     torch.set_num_threads(1)
-    train(cfg, data, "train_pbr", run, phase="flow", progress=False, device="cpu", max_minutes=max_minutes)
+    train(cfg, data, "train_pbr", run, phase="flow", progress=False, device="cpu", max_minutes=max_minutes,
+          workers=workers)
     torch.distributed.destroy_process_group()
 
 
+@pytest.mark.slow  # 73 s here (2 processes x 2 workers on 2 busy cores)
 def test_ddp_two_processes_match_one(data, tmp_path):
+    """2 gloo processes, each with 2 DataLoader workers building its samples, train the weights of 1 process."""
     torch.set_num_threads(1)
     one, two = tmp_path / "one", tmp_path / "two"
     cfg1 = _cfg(batch_size=4, micro_batch=4, steps_flow=3)
@@ -140,7 +143,7 @@ def test_ddp_two_processes_match_one(data, tmp_path):
     shutil.copytree(one / "cache", two / "cache")
     shutil.copytree(one / "features", two / "features")
     cfg2 = _cfg(batch_size=4, micro_batch=2, steps_flow=3)  # 2 processes x 2 samples = the same global batch
-    mp.spawn(_ddp_worker, args=(2, _free_port(), data, two, cfg2), nprocs=2, join=True)
+    mp.spawn(_ddp_worker, args=(2, _free_port(), data, two, cfg2, None, 2), nprocs=2, join=True)
     w1, w2 = load_safetensors(one / "flow.safetensors"), load_safetensors(two / "flow.safetensors")
     _same(w1, w2, tol=2e-5)
     # and training really moved the weights (the comparison is not between two untouched inits)
@@ -233,29 +236,43 @@ def _prep_worker(rank, world, port, data, run, cfg):
         (run / f"fitted-by-rank-{rank}").touch()
         return real_fit(self, x)
 
+    real_shard = TrainData._prepare_shard
+
+    def prepare_shard(self, s, images, backend):  # and one per shard a process prepares
+        (run / f"shard-{s}-by-rank-{rank}").touch()
+        return real_shard(self, s, images, backend)
+
     data_module.PCAProjector.fit = fit
+    TrainData._prepare_shard = prepare_shard
     torch.distributed.init_process_group("gloo")
-    TrainData(cfg, data, "train_pbr", run, progress=False)
+    TrainData(cfg, data, "train_pbr", run, progress=False, images_per_shard=1)
     torch.distributed.destroy_process_group()
 
 
 def test_ddp_data_preparation_is_split_and_gives_the_one_process_cache(data, tmp_path):
-    """Two processes prepare from scratch (rank 0: query features + PCA; each rank half of the images): the cache
-    and the PCA basis they leave are bit-identical to one process's, and the per-rank shards are gone."""
+    """Two processes prepare from scratch (rank 0: query features + PCA; rank r the shards r, r + 2, ...): the
+    shards, the index and the PCA basis they leave are bit-identical to one process's."""
     from flose.training.data import TrainData
 
     torch.set_num_threads(1)
     cfg = _cfg()
     one, two = tmp_path / "one", tmp_path / "two"
-    TrainData(cfg, data, "train_pbr", one, progress=False)
+    TrainData(cfg, data, "train_pbr", one, progress=False, images_per_shard=1)
     mp.spawn(_prep_worker, args=(2, _free_port(), data, two, cfg), nprocs=2, join=True)
-    c1, c2 = sorted((one / "cache").iterdir()), sorted((two / "cache").iterdir())
-    assert [p.name for p in c1] == [p.name for p in c2] and len(c1) == 1  # no shard left behind
-    a, b = load_safetensors(c1[0]), load_safetensors(c2[0])
-    assert a.keys() == b.keys()
-    for k in a:
-        assert torch.equal(a[k], b[k]), k
+    d1, d2 = list((one / "cache").iterdir()), list((two / "cache").iterdir())
+    assert len(d1) == 1 and [p.name for p in d1] == [p.name for p in d2]
+    f1, f2 = sorted(p.name for p in d1[0].iterdir()), sorted(p.name for p in d2[0].iterdir())
+    assert f1 == f2 and "index.safetensors" in f1 and sum(n.endswith(".done") for n in f1) == 3
+    for name in f1:
+        if name.endswith(".safetensors"):
+            a, b = load_safetensors(d1[0] / name), load_safetensors(d2[0] / name)
+            assert a.keys() == b.keys()
+            for k in a:
+                assert torch.equal(a[k], b[k]), (name, k)
     # (the files' bytes differ: safetensors orders the metadata keys of its header at random)
     p1, p2 = load_safetensors(one / "pca.safetensors"), load_safetensors(two / "pca.safetensors")
     assert p1.keys() == p2.keys() and all(torch.equal(p1[k], p2[k]) for k in p1)
     assert sorted(p.name for p in two.glob("fitted-by-rank-*")) == ["fitted-by-rank-0"]  # only rank 0 fitted the PCA
+    # each shard prepared once, by its rank (3 images, 1 per shard: rank 0 shards 0 and 2, rank 1 shard 1)
+    assert sorted(p.name for p in two.glob("shard-*-by-rank-*")) == ["shard-0-by-rank-0", "shard-1-by-rank-1",
+                                                                       "shard-2-by-rank-0"]
