@@ -43,7 +43,7 @@ from flose.flow.cfm import sample_time
 from flose.io.bop import BopDataset
 from flose.model import collate
 from flose.samples import Augment, QuerySet, check_units, lift_target, make_sample
-from flose.training import shards as sh
+import flose.training.shards as sh
 
 #: images per shard file (a cache setting: part of the key)
 IMAGES_PER_SHARD = 32
