@@ -2,20 +2,22 @@
 images, and how fast one DataLoader worker builds samples (a benchmark of the pipeline's cost, not of accuracy).
 
     PYTHONPATH=src OMP_NUM_THREADS=1 python -m benchmarks.bench_data_scale --src DATA240 --work WORK \\
-        --sizes 240,2400,10000 --out benchmarks/results/data_scale.json
+        --sizes 240,2400,10000 --appearance none --out benchmarks/results/data_scale.json
 
 ``--src``: a rendered train_pbr split (``flose synth --out DATA240 --scenes 24 --images-per-scene 10 --splits
 train_pbr --width 320 --height 240``). The larger datasets are made by REPLICATING it (:func:`replicate`): scene
 ``k`` of the copy is scene ``k mod S`` of the source, its JSON files copied and its image folders symlinked, so
 the copy costs no rendering; the instances repeat, which measures the pipeline, not what the model learns.
 
-Per size, in a fresh process under ``/usr/bin/time -v``: ``flose train --preset cpu --appearance rgb --points N
+Per size, in a fresh process under ``/usr/bin/time -v``: ``flose train --preset cpu --appearance A --points TRAIN_POINTS
 --phase encoder --steps-encoder 3 --stop-at-step 2 --threads 1`` into an empty run directory. Reported: the
 preparation's seconds (``TrainData`` construction) and per image, the process's RSS right after the preparation
 and its peak (``Maximum resident set size``: the trainer's process; DataLoader workers are separate processes),
-the encoder step's seconds, and in a second process on the prepared cache the seconds per sample of
-``TrainData.sample`` (one process = what one DataLoader worker delivers) at N; then the workers one optimiser
-step needs = batch / (samples per second per worker x seconds per step).
+the encoder step's seconds (at ``--train-points``, the preset's 128), and in a second process on the prepared cache
+the seconds per sample of ``TrainData.sample`` (one process = what one DataLoader worker delivers) at N =
+``--points`` and N = ``--train-points``; then the workers one optimiser step at ``--train-points`` needs = batch x
+seconds per sample / seconds per step. ``--appearance``: the backend of the runs (default ``rgb``; ``none``:
+``--no-appearance``, the cheapest preparation).
 """
 
 from __future__ import annotations
@@ -62,14 +64,18 @@ import torch
 from flose.config import FloseConfig
 from flose.training.data import TrainData
 torch.set_num_threads(1)
+from dataclasses import replace
 run, dataset, n = sys.argv[1], sys.argv[2], int(sys.argv[3])
-cfg = FloseConfig.from_dict(json.loads(open(run + "/config.json").read()))
-d = TrainData(cfg, dataset, "train_pbr", run, progress=False)
-d.sample("encoder", 0, 0)
-t0 = time.perf_counter()
-for i in range(n):
-    d.sample("encoder", 1, i)
-print("BENCH " + json.dumps({"sample_s": (time.perf_counter() - t0) / n, "points": cfg.n_points}), flush=True)
+out = {}
+for points in sys.argv[4:]:
+    cfg = replace(FloseConfig.from_dict(json.loads(open(run + "/config.json").read())), n_points=int(points))
+    d = TrainData(cfg, dataset, "train_pbr", run, progress=False)
+    d.sample("encoder", 0, 0)
+    t0 = time.perf_counter()
+    for i in range(n):
+        d.sample("encoder", 1, i)
+    out[f"sample_s_N{points}"] = (time.perf_counter() - t0) / n
+print("BENCH " + json.dumps(out), flush=True)
 """
 
 
@@ -102,29 +108,33 @@ def _time_v(text: str) -> dict:
     return {"peak_rss_mib": int(rss.group(1)) / 1024 if rss else None}
 
 
-def run_size(dataset: Path, work: Path, images: int, points: int, workers: int, samples: int) -> dict:
-    run = work / f"run{images}"
+def run_size(dataset: Path, work: Path, images: int, points: int, workers: int, samples: int,
+             appearance: str = "rgb", train_points: int = 128) -> dict:
+    run = work / f"run{images}-{appearance}"
     shutil.rmtree(run, ignore_errors=True)
     env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH="src")
     cmd = ["/usr/bin/time", "-v", sys.executable, "-c", _CHILD_TRAIN, "-q", "train", "--dataset", str(dataset),
-           "--out", str(run), "--preset", "cpu", "--appearance", "rgb", "--points", str(points), "--phase", "encoder",
+           "--out", str(run), "--preset", "cpu", *(["--no-appearance"] if appearance == "none" else ["--appearance", appearance]),
+           "--points", str(train_points), "--phase", "encoder",
            "--steps-encoder", "3", "--stop-at-step", "2", "--threads", "1", "--workers", str(workers)]
     t0 = time.perf_counter()
-    r = subprocess.run(cmd, env=env, capture_output=True, text=True)
+    r = subprocess.run(cmd, env=env, capture_output=True, text=True, check=False)
     wall = time.perf_counter() - t0
     if r.returncode:
         raise RuntimeError(r.stderr[-3000:])
-    row = {"images": images, "workers": workers, "points": points, "wall_s": wall} | _time_v(r.stderr)
+    row = {"images": images, "appearance": appearance, "workers": workers, "train_points": train_points,
+           "wall_s": wall} | _time_v(r.stderr)
     row |= json.loads(next(x for x in r.stdout.splitlines() if x.startswith("BENCH "))[6:])
     row["prep_s_per_image"] = row["prep_s"] / images
     rep = json.loads((run / "train_report.json").read_text())["encoder"]
     row["step_s"] = rep["elapsed_s"] / max(1, rep["steps"])
     row["batch_size"] = json.loads((run / "config.json").read_text())["train"]["batch_size"]
-    s = subprocess.run([sys.executable, "-c", _CHILD_SAMPLE, str(run), str(dataset), str(samples)], env=env,
+    s = subprocess.run([sys.executable, "-c", _CHILD_SAMPLE, str(run), str(dataset), str(samples), str(points), str(train_points)], env=env,
                        capture_output=True, text=True, check=True)
     row |= json.loads(next(x for x in s.stdout.splitlines() if x.startswith("BENCH "))[6:])
-    row["samples_per_s_per_worker"] = 1.0 / row["sample_s"]
-    row["workers_per_step"] = row["batch_size"] / (row["samples_per_s_per_worker"] * row["step_s"])
+    row[f"samples_per_s_per_worker_N{points}"] = 1.0 / row[f"sample_s_N{points}"]
+    # workers that keep one step at N = train_points fed: batch / (samples per second per worker x step seconds)
+    row["workers_per_step"] = row["batch_size"] * row[f"sample_s_N{train_points}"] / row["step_s"]
     row["cache_mib"] = sum(f.stat().st_size for f in (run / "cache").rglob("*") if f.is_file()) / 2**20
     return row
 
@@ -134,8 +144,11 @@ def main(argv=None) -> None:
     ap.add_argument("--src", type=Path, required=True, help="a rendered train_pbr dataset (e.g. 240 images)")
     ap.add_argument("--work", type=Path, required=True, help="folder for the replicated datasets and the runs")
     ap.add_argument("--sizes", default="240,2400", help="numbers of images (comma-separated)")
-    ap.add_argument("--points", type=int, default=2048)
+    ap.add_argument("--points", type=int, default=2048, help="N of the timed samples")
+    ap.add_argument("--train-points", type=int, default=128, help="--points of the flose train runs (the cpu "
+                    "preset's; at 2048 the encoder step's own memory, ~8 GB, hides the data's)")
     ap.add_argument("--workers", type=int, default=0, help="--workers of the flose train runs")
+    ap.add_argument("--appearance", default="rgb", help="backend spec, or none (--no-appearance)")
     ap.add_argument("--samples", type=int, default=20, help="samples timed per size")
     ap.add_argument("--out", type=Path, default=None)
     a = ap.parse_args(argv)
@@ -143,7 +156,8 @@ def main(argv=None) -> None:
     rows = []
     for n in (int(x) for x in a.sizes.split(",")):
         ds = a.src if n == n_src else replicate(a.src, a.work / f"data{n}", n)
-        rows.append(run_size(ds, a.work, n, a.points, a.workers, a.samples))
+        rows.append(run_size(ds, a.work, n, a.points, a.workers, a.samples, a.appearance,
+                             a.train_points))
         print(json.dumps(rows[-1]), flush=True)
         if a.out:
             a.out.parent.mkdir(parents=True, exist_ok=True)

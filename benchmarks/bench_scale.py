@@ -197,7 +197,7 @@ def child_data(dataset: str, images: int) -> dict:
         t0 = time.perf_counter()
         d = TrainData(FloseConfig.preset_config("tiny"), dataset, "train_pbr", run, progress=False)
         s = time.perf_counter() - t0
-    return {"images": images, "instances": len(d.instances), "seconds": s, "rss_base_mib": base,
+    return {"images": images, "instances": d.n_instances, "seconds": s, "rss_base_mib": base,
             "peak_rss_mib": rss_mib(), "vmhwm_mib": hwm_mib()}
 
 

@@ -81,7 +81,7 @@ def test_user_errors_are_one_line_without_traceback(tmp_path):
     assert p.returncode == 1 and "dataset folder not found" in p.stdout and "Traceback" not in p.stderr + p.stdout
 
 
-@pytest.mark.parametrize("flag,value", [("--points", "8"), ("--match-weight", "-1")])
+@pytest.mark.parametrize("flag,value", [("--points", "8"), ("--match-weight", "-1"), ("--workers", "-1")])
 def test_train_refuses_bad_settings_in_one_line(tiny, tmp_path, flag, value):
     r = subprocess.run([sys.executable, "-m", "flose.cli", "train", "--dataset", str(tiny), "--split", "test",
                         "--out", str(tmp_path / "run"), "--preset", "tiny", flag, value],

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 import torch
 
-from flose.config import FloseConfig
 from flose.checkpoint import load_safetensors
+from flose.config import FloseConfig
 from flose.errors import FloseInputError
 from flose.synth import SynthConfig, generate_dataset
 from flose.training import TrainData, train

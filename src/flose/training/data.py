@@ -32,6 +32,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+import flose.training.shards as sh
 from flose.checkpoint import PHASES
 from flose.config import FloseConfig
 from flose.errors import FloseInputError
@@ -43,7 +44,6 @@ from flose.flow.cfm import sample_time
 from flose.io.bop import BopDataset
 from flose.model import collate
 from flose.samples import Augment, QuerySet, check_units, lift_target, make_sample
-import flose.training.shards as sh
 
 #: images per shard file (a cache setting: part of the key)
 IMAGES_PER_SHARD = 32

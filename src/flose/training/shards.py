@@ -30,7 +30,11 @@ import numpy as np
 import torch
 from safetensors import safe_open
 
-from flose.checkpoint import load_safetensors, load_safetensors_metadata, save_safetensors
+from flose.checkpoint import (
+    load_safetensors,
+    load_safetensors_metadata,
+    save_safetensors,
+)
 from flose.errors import FloseInputError
 from flose.io.files import write_json
 from flose.samples import TargetCloud
@@ -83,7 +87,7 @@ def write_shard(cache: Path, s: int, key: str, clouds: list[TargetCloud], rows: 
                                   "R": torch.tensor(np.array([x["R"] for x in rows], dtype=np.float64).reshape(-1, 3, 3)),
                                   "t": torch.tensor(np.array([x["t"] for x in rows], dtype=np.float64).reshape(-1, 3))}
     if clouds:
-        cat = lambda name: np.concatenate([getattr(c, name) for c in clouds])  # noqa: E731
+        cat = lambda name: np.concatenate([getattr(c, name) for c in clouds])
         t |= {"points": torch.from_numpy(cat("points").astype(np.float32)),
               "normals": torch.from_numpy(cat("normals").astype(np.float32)),
               "pixels": torch.from_numpy(cat("pixels").astype(np.int32)),
@@ -179,7 +183,7 @@ class ShardReader:
         pixels (M, 2) int32, edge_dist (M,) float32, features (M, F) float16 or None."""
         h = self._handle(int(shard))
         a, b = int(start), int(start) + int(length)
-        get = lambda k: h.get_slice(k)[a:b]  # noqa: E731
+        get = lambda k: h.get_slice(k)[a:b]
         feats = get("features") if "features" in h.keys() else None
         return TargetCloud(get("points").astype(np.float64), get("normals").astype(np.float64), get("pixels"),
                            get("edge_dist"), feats)
