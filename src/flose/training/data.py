@@ -10,7 +10,7 @@ Storage (:mod:`flose.training.shards`): the lifted targets go to ``RUN_DIR/cache
 ``images_per_shard`` images (float32 points, normals and edge distances, int32 pixels, float16 features), each
 written atomically with a completion marker, plus an index (instance -> shard, start, length, ids, R, t). ``KEY``
 hashes every setting the targets depend on and the format version; a file of another key is refused. In RAM
-:class:`TrainData` keeps only the index (about 150 bytes per instance) and the query sets: ``sample`` reads one
+:class:`TrainData` keeps only the index (about 170 bytes per instance) and the query sets: ``sample`` reads one
 instance's arrays through the shard's memory map, so the trainer's memory does not grow with the dataset.
 
 Resumable: a killed preparation leaves finished shards (file + marker); the next run prepares only the others.
@@ -70,7 +70,8 @@ class TrainData:
 
     In RAM: ``ids`` (n, 5) int64 (scene_id, im_id, gt_id, obj_id, val), ``R`` (n, 3, 3) and ``t`` (n, 3) float64
     (GT poses, mm), ``loc`` (n, 3) int64 (shard, start, length), ``train_idx`` / ``val_idx`` (int64 arrays into
-    them) and the query sets; no cloud. ``images_per_shard``: the shard size (in the cache key).
+    them) and the query sets (about 170 bytes per instance; no cloud). ``images_per_shard``: the shard size (in
+    the cache key).
     """
 
     def __init__(self, cfg: FloseConfig, dataset: str | Path, split: str, run_dir: str | Path, progress: bool = True,
