@@ -99,6 +99,7 @@ def test_a_killed_preparation_resumes_from_its_finished_shards(data, prepared, t
     monkeypatch.setattr(TrainData, "_prepare_shard", lambda self, s, ims, b: (done.append(s), real(self, s, ims, b)))
     d = TrainData(_cfg(), data, "train_pbr", run, progress=False, images_per_shard=1)
     assert done == [1, 2]  # shard 0 is kept as it was
+    assert not list(cache.glob("*.tmp"))  # the killed write's temporary is gone
     _equal(_tensors(clean), _tensors(cache))
     assert np.array_equal(d.loc, prepared.loc) and np.array_equal(d.ids, prepared.ids)
     s1, s2 = prepared.sample("encoder", 1, 3), d.sample("encoder", 1, 3)

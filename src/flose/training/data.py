@@ -165,6 +165,7 @@ class TrainData:
     def _prepare_shard(self, s: int, images: list[tuple[int, int]], backend) -> None:
         """Lift the instances of ``images`` (appearance features in one backend call per image) into shard s."""
         cfg = self.cfg
+        sh.remove_stale(self.cache, s)
         clouds, rows = [], []
         units_bad, units_first = 0, None
         for sc, im in images:

@@ -76,6 +76,12 @@ def shard_done(cache: Path, s: int, key: str) -> dict | None:
     return info
 
 
+def remove_stale(cache: Path, s: int) -> None:
+    """Delete the temporary files a killed write of shard ``s`` (or its marker) left behind."""
+    for p in list(cache.glob(f".shard-{s:05d}.*.tmp")):
+        p.unlink(missing_ok=True)
+
+
 def write_shard(cache: Path, s: int, key: str, clouds: list[TargetCloud], rows: list[dict], n_images: int,
                 units_bad: int = 0, units_first: str | None = None) -> None:
     """Write shard ``s`` (its instances ``clouds`` with their ``rows``: scene_id, im_id, gt_id, obj_id, R, t,
