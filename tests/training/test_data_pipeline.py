@@ -144,3 +144,9 @@ def test_train_data_holds_an_index_not_the_clouds(prepared, monkeypatch):
     assert tc.points.shape == (n, 3) and tc.features.dtype == np.float16
     with sh.safe_open(str(sh.shard_path(prepared.cache, s)), framework="np") as f:
         assert np.array_equal(tc.points, f.get_tensor("points")[a:a + n].astype(np.float64))
+        assert np.array_equal(tc.features, f.get_tensor("features")[a:a + n])
+    # no shard stays mapped after the reads (its pages would count in the RSS)
+    for i in range(prepared.n_instances):
+        prepared.instance(i)
+    with open("/proc/self/maps") as f:
+        assert str(prepared.cache) not in f.read()

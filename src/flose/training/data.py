@@ -11,7 +11,8 @@ Storage (:mod:`flose.training.shards`): the lifted targets go to ``RUN_DIR/cache
 written atomically with a completion marker, plus an index (instance -> shard, start, length, ids, R, t). ``KEY``
 hashes every setting the targets depend on and the format version; a file of another key is refused. In RAM
 :class:`TrainData` keeps only the index (about 170 bytes per instance) and the query sets: ``sample`` reads one
-instance's arrays through the shard's memory map, so the trainer's memory does not grow with the dataset.
+instance's arrays from its shard (a memory map of exactly its rows, unmapped after the copy), so the trainer's
+memory does not grow with the dataset.
 
 Resumable: a killed preparation leaves finished shards (file + marker); the next run prepares only the others.
 
@@ -225,7 +226,7 @@ class TrainData:
     # ---- sampling
     def instance(self, k: int):
         """(row, TargetCloud) of instance k: the row a dict (scene_id, im_id, gt_id, obj_id, R, t, val); the
-        cloud read from its shard (memory-mapped)."""
+        cloud read from its shard (:meth:`flose.training.shards.ShardReader.read`)."""
         sc, im, gid, oid, val = (int(v) for v in self.ids[k])
         row = dict(scene_id=sc, im_id=im, gt_id=gid, obj_id=oid, R=self.R[k], t=self.t[k], val=bool(val))
         return row, self.reader.read(*self.loc[k])
@@ -246,7 +247,7 @@ class TrainData:
         return collate_batch([self.sample(phase, step, i, val) for i in indices], self.cfg.feat_dim, device)
 
     def forget_handles(self) -> None:
-        """Drop the open shard maps and the query meshes' ray-casting scenes (a forked worker makes its own)."""
+        """Drop the parsed shard headers and the query meshes' ray-casting scenes (a forked worker makes its own)."""
         self.reader.reset()
         for qs in self.query.values():
             qs._scene = None

@@ -1,4 +1,4 @@
-"""On-disk shards of lifted training targets, read back one instance at a time through memory maps.
+"""On-disk shards of lifted training targets, read back one instance at a time through memory maps of its rows.
 
 Layout of one cache (``RUN_DIR/cache/targets_SPLIT_KEY/``, ``KEY`` = the hash of every setting the targets
 depend on, :meth:`flose.training.data.TrainData.cache_key`):
@@ -23,7 +23,6 @@ expected one is refused (:class:`~flose.errors.FloseInputError`), never mixed in
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import numpy as np
@@ -117,7 +116,7 @@ def read_query(cache: Path, key: str) -> dict[str, torch.Tensor] | None:
     if not p.is_file():
         return None
     check_key(p, key)
-    return load_safetensors(p)
+    return {k: v.clone() for k, v in load_safetensors(p).items()}  # copies: the file does not stay mapped
 
 
 def write_index(cache: Path, key: str, n_shards: int) -> None:
@@ -162,40 +161,52 @@ def read_index(cache: Path, key: str) -> tuple[dict[str, np.ndarray], dict[str, 
         return {k: f.get_tensor(k) for k in f.keys()}, meta
 
 
+_DTYPES = {"F64": np.float64, "F32": np.float32, "F16": np.float16, "I64": np.int64, "I32": np.int32}
+
+
+def read_header(path: Path) -> tuple[int, dict]:
+    """(byte offset of the data, {name: (dtype, shape, (begin, end))}) of a safetensors file (its JSON header)."""
+    with open(path, "rb") as f:
+        n = int.from_bytes(f.read(8), "little")
+        head = json.loads(f.read(n))
+    head.pop("__metadata__", None)
+    return 8 + n, {k: (np.dtype(_DTYPES[v["dtype"]]), tuple(v["shape"]), tuple(v["data_offsets"])) for k, v in head.items()}
+
+
 class ShardReader:
-    """One instance's arrays at a time from the shard files, through safetensors' memory maps (``safe_open``:
-    the file is mapped, a slice reads only its pages). Handles are opened lazily and per process (a forked
-    DataLoader worker opens its own)."""
+    """One instance's arrays at a time from the shard files: each slice is memory-mapped (``numpy.memmap`` of
+    exactly its rows, at the offsets of the safetensors header), copied and unmapped again, so no page of a shard
+    stays in the process (a map held open per shard would keep the pages read around each slice resident: RSS
+    growing with the shards touched). Only the parsed headers are kept, per process."""
 
     def __init__(self, cache: Path):
         self.cache = Path(cache)
-        self._open: dict[int, object] = {}
-        self._pid = os.getpid()
+        self._heads: dict[int, tuple[int, dict]] = {}
 
     def reset(self) -> None:
-        self._open = {}
-        self._pid = os.getpid()
+        self._heads = {}
 
-    def _handle(self, s: int):
-        if self._pid != os.getpid():
-            self.reset()
-        h = self._open.get(s)
-        if h is None:
-            h = self._open[s] = safe_open(str(shard_path(self.cache, s)), framework="np")
-        return h
+    def _slice(self, s: int, name: str, a: int, b: int) -> np.ndarray | None:
+        head = self._heads.get(s)
+        if head is None:
+            head = self._heads[s] = read_header(shard_path(self.cache, s))
+        base, tensors = head
+        if name not in tensors:
+            return None
+        dtype, shape, (begin, _) = tensors[name]
+        row = int(np.prod(shape[1:], dtype=np.int64))
+        if b <= a:
+            return np.zeros((0, *shape[1:]), dtype)
+        mm = np.memmap(shard_path(self.cache, s), dtype=dtype, mode="r", offset=base + begin + a * row * dtype.itemsize,
+                       shape=(b - a, *shape[1:]))
+        out = np.array(mm)
+        del mm  # unmapped: the pages leave the process
+        return out
 
     def read(self, shard: int, start: int, length: int) -> TargetCloud:
         """The TargetCloud of one instance: points/normals float64 (M, 3) mm (from the float32 on disk),
         pixels (M, 2) int32, edge_dist (M,) float32, features (M, F) float16 or None."""
-        h = self._handle(int(shard))
-        a, b = int(start), int(start) + int(length)
-        get = lambda k: h.get_slice(k)[a:b]
-        feats = get("features") if "features" in h.keys() else None
+        s, a, b = int(shard), int(start), int(start) + int(length)
+        get = lambda k: self._slice(s, k, a, b)  # noqa: E731
         return TargetCloud(get("points").astype(np.float64), get("normals").astype(np.float64), get("pixels"),
-                           get("edge_dist"), feats)
-
-    def __getstate__(self):  # pickled (spawned workers): handles are reopened there
-        return {"cache": self.cache}
-
-    def __setstate__(self, st):
-        self.__init__(st["cache"])
+                           get("edge_dist"), get("features"))
