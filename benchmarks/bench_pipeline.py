@@ -21,6 +21,7 @@ Feature ablations (overlap only / appearance only / geometry-only RPF-style) nee
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import time
 
@@ -72,7 +73,7 @@ def run_split(name, ds_root, a, out, report):
     ds = BopDataset(ds_root)
     gt = gt_lookup(ds)
     res = {}
-    paper = inference_config("paper", threads=a.threads)
+    paper = inference_config("paper", threads=a.threads, seed=a.seed)
     est = make_estimator(a.checkpoint, paper)
     items = collect(est, ds)
     res["n_objects"] = len(items)
@@ -139,6 +140,53 @@ def plots(report, out):
     fig.savefig(out / "bench_pipeline.png", dpi=120)
 
 
+ORDERINGS = {  # the paper's claims (Fig. 4b, 4c): each list from best to worst
+    "solvers": ["ransac+icp", "svd+icp", "ransac", "svd"],
+}
+
+
+def _holds(values: dict, order: list) -> list[dict]:
+    """For each adjacent pair of ``order``: the means, and whether the better one's worst seed beats the worse one's
+    best seed ("beyond the spread")."""
+    out = []
+    for hi, lo in itertools.pairwise(order):
+        a, b = values[hi], values[lo]
+        out.append({"better": hi, "worse": lo, "mean_better": float(np.mean(a)), "mean_worse": float(np.mean(b)),
+                    "holds_on_mean": bool(np.mean(a) > np.mean(b)), "holds_beyond_spread": bool(min(a) > max(b))})
+    return out
+
+
+def multi_seed(a, seeds: list[int]) -> None:
+    """Every study once per estimator seed; per set the AR of each seed, mean, spread and the orderings."""
+    import torch
+
+    torch.set_num_threads(a.threads)
+    a.out.mkdir(parents=True, exist_ok=True)
+    sets = a.sets.split(",")
+    splits = ([("synthetic", synthetic_split(a.out, a.dataset))] if "synthetic" in sets else []) + \
+        real_sets(a.real, [s for s in ("lmo", "tyol") if s in sets])
+    report = {"checkpoint": str(a.checkpoint or "packaged default"), "seeds": seeds, "per_seed": {}, "summary": {}}
+    for s in seeds:
+        per = {}
+        for nm, root in splits:
+            sub = argparse.Namespace(**{**vars(a), "seed": s, "k_images": a.k_images if nm == "synthetic" else None})
+            run_split(nm, root, sub, a.out / f"seed{s}", per)
+        report["per_seed"][s] = per
+        (a.out / "bench_pipeline_seeds.json").write_text(json.dumps(report, indent=1))
+    for nm, _ in splits:
+        runs = [report["per_seed"][s][nm] for s in seeds]
+        solv = {m: [r["solvers"][m]["bop19_average_recall"] for r in runs] for m in runs[0]["solvers"]}
+        ks = sorted(int(k) for k in runs[0]["euler_steps"])
+        steps = {k: [r["euler_steps"][k]["bop19_average_recall"] for r in runs] for k in ks}
+        report["summary"][nm] = {
+            "solvers": {m: {"ar": v, "mean": float(np.mean(v)), "spread": float(np.ptp(v))} for m, v in solv.items()},
+            "euler_steps": {k: {"ar": v, "mean": float(np.mean(v)), "spread": float(np.ptp(v))} for k, v in steps.items()},
+            "orderings": {"solvers": _holds(solv, ORDERINGS["solvers"]),
+                          "ar_rises_with_K": _holds({k: steps[k] for k in ks[::-1]}, ks[::-1])}}
+        print(nm, json.dumps(report["summary"][nm]["orderings"], indent=1), flush=True)
+    (a.out / "bench_pipeline_seeds.json").write_text(json.dumps(report, indent=1))
+
+
 def main():
     ap = base_parser(__doc__.splitlines()[0])
     ap.add_argument("--steps", default="1,2,5,10,20,50", help="comma list of Euler steps K for the steps study")
@@ -146,7 +194,14 @@ def main():
     ap.add_argument("--ablation", action="append", default=[], help="NAME=RUN_DIR: a feature ablation (repeatable)")
     ap.add_argument("--hypotheses", type=int, default=4, help="also run with this many flow samples per object (1: skip)")
     ap.add_argument("--sets", default="synthetic,lmo,tyol", help="which test sets to run")
+    ap.add_argument("--seeds", default="0", help="comma list of estimator seeds (flow noise, RANSAC); with several, "
+                    "every study runs once per seed and the JSON's `orderings` says which orderings hold beyond the "
+                    "seed spread")
     a = ap.parse_args()
+    seeds = [int(x) for x in a.seeds.split(",")]
+    a.seed = seeds[0]
+    if len(seeds) > 1:
+        return multi_seed(a, seeds)
     import torch
 
     torch.set_num_threads(a.threads)

@@ -65,7 +65,7 @@ def mesh_check(model, points_mm: np.ndarray, diameter: float, n: int = 20000, se
             "samples_to_mesh_p95": float(np.quantile(d_pts_to_mesh, 0.95)),
             "mesh_to_samples_median": float(np.median(d_mesh_to_pts)),
             "mesh_to_samples_p95": float(np.quantile(d_mesh_to_pts, 0.95)),
-            "vertices": int(len(model.vertices)), "faces": int(len(model.faces)),
+            "vertices": len(model.vertices), "faces": len(model.faces),
             "watertight": bool(tm.is_watertight)}
 
 
