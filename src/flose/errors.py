@@ -28,3 +28,7 @@ class FloseInputError(Exception):
         if fix:
             msg += f" (fix: {fix})"
         super().__init__(msg)
+
+    def __reduce__(self):
+        # picklable with its fields (an error raised in a `flose evaluate --workers` process reaches the parent)
+        return (type(self), (self.path, self.problem, self.fix, self.field))

@@ -63,13 +63,16 @@ def evaluate(
     split: str = typer.Option("test", "--split"),
     out: Optional[Path] = typer.Option(None, "--out", help="scores JSON to write"),
     targets: str = typer.Option("test_targets_bop19.json", "--targets", help="targets file name in the dataset root"),
+    workers: int = typer.Option(1, "--workers", help="processes computing the errors of different images (scores "
+                                "identical for any count)"),
 ):
     """Score a results CSV with the BOP 2019 protocol (VSD, MSSD, MSPD, AR)."""
+    at_least("--workers", workers, 1)
     if out is not None:
         check_writable(out, "scores JSON")
     BopDataset(dataset).scene_ids(split)  # the dataset and split exist (before the progress bar)
     t0 = time.perf_counter()
-    scores = evaluate_results(dataset, split, results, targets_filename=targets, progress=True)
+    scores = evaluate_results(dataset, split, results, targets_filename=targets, progress=True, workers=workers)
     scores["eval_seconds"] = time.perf_counter() - t0
     print_scores(scores, console())
     if out is not None:

@@ -7,13 +7,19 @@ Choices that make the numbers equal the official toolkit's:
 * models from ``models_eval/`` when the dataset has it (BOP evaluates on those), all vertices;
 * test depth as ``float32(png) * depth_scale``; image width from the depth image (MSPD scaling);
 * VSD renders sample the ray through ``(x + 0.5, y + 0.5)`` for pixel (x, y), as the toolkit's
-  OpenGL renderer does (``pixel_offset=0.5``), rendered only inside the projected bounding sphere;
-* the GT render of an instance is cached across the estimates compared with it.
+  OpenGL renderer does (``pixel_offset=0.5``), rendered only inside a window around the projected model box
+  (:func:`flose.eval.vsd.render_window`);
+* per image and object, every estimate and every GT instance is rendered once (one ray cast for all of them) and
+  reused against every GT / estimate; the test distance map is computed once per image (:mod:`flose.eval.vsd`);
+* ``workers > 1`` spreads the images over spawned processes and merges their records in image order.
 """
 
 from __future__ import annotations
 
+import multiprocessing as mp
+import sys
 from collections import defaultdict
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -24,9 +30,9 @@ from flose.io.results import read_results_csv
 from flose.io.files import read_depth
 from flose.types import Estimate
 from flose.eval import bop19, metrics
-from flose.eval.pose_errors import calc_pose_errors_batch
+from flose.eval import vsd as vsd_mod
+from flose.eval.pose_errors import PoseErrors, calc_pose_errors_batch
 from flose.errors import FloseInputError
-from flose.geometry.camera import sphere_bbox
 from flose.geometry.render import Renderer
 from flose.geometry.symmetry import symmetry_transformations
 
@@ -34,28 +40,113 @@ from flose.geometry.symmetry import symmetry_transformations
 BOP_RENDER_PIXEL_OFFSET = 0.5
 
 
-class _DepthRenderer:
-    """``render_depth(R, t) -> (depth crop, (x0, y0))`` for one object and camera, with a small pose cache."""
+class _ImageEvaluator:
+    """Raw errors of the selected estimates of one image at a time (what a ``--workers`` process runs).
 
-    def __init__(self, renderer: Renderer, obj_id: int, K, width: int, height: int, radius: float):
-        self.r, self.obj_id, self.K, self.W, self.H, self.radius = renderer, obj_id, K, width, height, radius
-        self.cache: dict[bytes, tuple] = {}
+    Holds the dataset reader, the renderer and the per-object data (vertices, symmetries, MSSD support points,
+    bounding radius and box), all built on first use. ``__call__((sc, im, {obj_id: [(est_id, Estimate)]}))`` returns
+    ``(image width px, gt_records, est_records, details)`` of that image; the values do not depend on which process computes them.
+    """
 
-    def __call__(self, R, t):
-        key = np.asarray(R, dtype=np.float64).tobytes() + np.asarray(t, dtype=np.float64).tobytes()
-        hit = self.cache.get(key)
-        if hit is not None:
-            return hit
-        win = sphere_bbox(np.asarray(t, dtype=np.float64), self.radius, self.K, self.W, self.H)
-        if win is None:
-            out = (np.zeros((1, 1), np.float32), (0, 0))
-        else:
-            d = self.r.render_depth(self.obj_id, R, t, self.K, self.W, self.H, window=win,
-                                    pixel_offset=BOP_RENDER_PIXEL_OFFSET)
-            out = (d, (win[0], win[1]))
-        if len(self.cache) < 64:
-            self.cache[key] = out
+    def __init__(self, root: Path, split: str, vsd: bool, return_details: bool, ray_threads: int = 0):
+        self.ds = _dataset(root)
+        self.split, self.vsd, self.return_details = split, vsd, return_details
+        self.renderer = Renderer([]) if vsd else None
+        if self.renderer is not None:
+            self.renderer.ray_threads = ray_threads
+        self.objs: dict[int, dict] = {}
+
+    def obj_data(self, o: int) -> dict:
+        if o not in self.objs:
+            m = self.ds.model(o)
+            Rs, ts = symmetry_transformations(self.ds.models_info[o].symmetries)
+            pts = m.vertices
+            self.objs[o] = dict(pts=pts, Rs=Rs, ts=ts, support=metrics.mssd_support_points(pts),
+                                radius=float(np.linalg.norm(pts, axis=1).max()),
+                                bounds=np.stack([pts.min(0), pts.max(0)]), diameter=self.ds.models_info[o].diameter)
+            if self.vsd and not self.renderer.has(o):
+                self.renderer.add_model(m)
+        return self.objs[o]
+
+    def _renders(self, o: int, od: dict, Rs, ts, K, W: int, H: int) -> list:
+        """Depth renders ``(crop, (x0, y0))`` (None: outside the image) of object o in poses Rs (N, 3, 3), ts (N, 3)."""
+        wins = [vsd_mod.render_window(K, R, t, od["bounds"], od["radius"], W, H) for R, t in zip(Rs, ts)]
+        idx = [i for i, w in enumerate(wins) if w is not None]
+        depths = self.renderer.render_depth_batch(o, [Rs[i] for i in idx], [ts[i] for i in idx], K,
+                                                  [wins[i] for i in idx], pixel_offset=BOP_RENDER_PIXEL_OFFSET)
+        out = [None] * len(wins)
+        for i, d in zip(idx, depths):
+            out[i] = (d, (wins[i][0], wins[i][1]))
         return out
+
+    def __call__(self, task):
+        sc, im, sel_by_obj = task
+        ds, split = self.ds, self.split
+        gts = ds.scene_gt(split, sc)[im]
+        cam = ds.scene_cameras(split, sc)[im]
+        K = cam.K
+        dist_test = None
+        W, H = cam.width, cam.height
+        if self.vsd:
+            depth = read_depth(ds.find_image(ds.scene_dir(split, sc), "depth", im), cam.depth_scale)
+            H, W = depth.shape
+        gt_records = [bop19.GTRecord(sc, im, g.gt_id, g.obj_id, float(g.visib_fract if g.visib_fract is not None else 1.0))
+                      for g in gts]
+        est_records, details = [], []
+        for o, sel in sel_by_obj.items():
+            od = self.obj_data(o)
+            Re = np.stack([e.R for _, e in sel])
+            te = np.stack([e.t for _, e in sel])
+            gts_o = [g for g in gts if g.obj_id == o]
+            errs = [dict() for _ in sel]
+            if self.vsd and gts_o:
+                # VSD shortcut per (estimate, GT); each estimate and each GT rendered once, in one ray cast each
+                need = np.array([[metrics.sphere_projections_overlap(0.5 * od["diameter"], t, g.t) for g in gts_o]
+                                 for t in te], dtype=bool).reshape(len(sel), len(gts_o))
+                ei, gi = np.nonzero(need.any(axis=1))[0], np.nonzero(need.any(axis=0))[0]
+                r_est = dict(zip(ei, self._renders(o, od, Re[ei], te[ei], K, W, H)))
+                r_gt = dict(zip(gi, self._renders(o, od, [gts_o[j].R for j in gi], [gts_o[j].t for j in gi], K, W, H)))
+                if dist_test is None and len(gi):
+                    dist_test = vsd_mod.image_dist(depth, K)
+            for j, g in enumerate(gts_o):
+                pes = calc_pose_errors_batch(Re, te, g.R, g.t, pts=od["pts"], Rs=od["Rs"], ts=od["ts"], K=K,
+                                             diameter=od["diameter"], support_pts=od["support"])
+                if self.vsd:
+                    vs = np.ones((len(sel), len(VSD_TAUS)))
+                    rows = np.nonzero(need[:, j])[0]
+                    if len(rows):
+                        st = vsd_mod.gt_state(r_gt[j], dist_test, K, VSD_DELTA_MM)
+                        vs[rows] = vsd_mod.vsd_against_gt(st, [r_est[b] for b in rows], dist_test, K, VSD_DELTA_MM,
+                                                          VSD_TAUS, od["diameter"])
+                    pes = [PoseErrors(pe.mssd, pe.mspd, tuple(float(x) for x in v)) for pe, v in zip(pes, vs)]
+                for i, pe in enumerate(pes):
+                    errs[i][g.gt_id] = pe
+                    if self.return_details:
+                        est_id, e = sel[i]
+                        details.append(dict(scene_id=sc, im_id=im, obj_id=o, est_id=est_id, gt_id=g.gt_id, score=e.score,
+                                            mssd=pe.mssd, mspd=pe.mspd, vsd=list(pe.vsd) if pe.vsd is not None else None))
+            for (est_id, e), er in zip(sel, errs):
+                est_records.append(bop19.EstimateRecord(sc, im, o, est_id, e.score, er))
+        return W, gt_records, est_records, details
+
+
+def _dataset(root: Path) -> BopDataset:
+    return BopDataset(root, models_dir="models_eval" if (root / "models_eval" / "models_info.json").is_file() else None)
+
+
+_WORKER: dict = {}
+
+
+def _worker_init(root, split, vsd, return_details) -> None:
+    """Start of a ``--workers`` process: one thread for torch (if loaded) and for the ray caster."""
+    torch = sys.modules.get("torch")
+    if torch is not None:
+        torch.set_num_threads(1)
+    _WORKER["ev"] = _ImageEvaluator(Path(root), split, vsd, return_details, ray_threads=1)
+
+
+def _worker_run(task):
+    return _WORKER["ev"](task)
 
 
 def average_time_per_image(estimates: list[Estimate]) -> float:
@@ -79,6 +170,7 @@ def evaluate_results(
     visib_gt_min: float = -1.0,
     vsd: bool = True,
     images: set | None = None,
+    workers: int = 1,
 ) -> dict:
     """Score estimates (a results CSV path or a list of :class:`Estimate`) on ``dataset/split``.
 
@@ -88,9 +180,13 @@ def evaluate_results(
     object, the raw errors ``{scene_id, im_id, obj_id, est_id, gt_id, score, mssd, mspd, vsd}``.
     ``images``: a set of ``(scene_id, im_id)`` to score on (targets of other images are dropped, so a run on
     part of a split is not counted as missing the rest; not the BOP protocol, for benchmarks on subsets).
+    ``workers``: processes (spawned) that compute the errors of different images; the records are merged in image
+    order, so the scores are the same, bit for bit, for any count (>= 1; 1 = in this process).
     """
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
     root = Path(dataset)
-    ds = BopDataset(root, models_dir="models_eval" if (root / "models_eval" / "models_info.json").is_file() else None)
+    ds = _dataset(root)
     ests = read_results_csv(results) if not isinstance(results, list) else results
     # a named targets file must exist (a misspelt name would otherwise score every GT instance)
     targets = ds.targets(split, targets_filename, required=targets_filename != "test_targets_bop19.json")
@@ -125,70 +221,40 @@ def evaluate_results(
             k = cnt if n_top == -1 else (len(order) if n_top == 0 else n_top)
             selected[(sc, im, o)] = order[:k]
 
-    obj_cache = {}
-
-    def obj_data(o):
-        if o not in obj_cache:
-            m = ds.model(o)
-            Rs, ts = symmetry_transformations(info[o].symmetries)
-            pts = m.vertices
-            obj_cache[o] = dict(pts=pts, Rs=Rs, ts=ts, support=metrics.mssd_support_points(pts),
-                                radius=float(np.linalg.norm(pts, axis=1).max()), diameter=info[o].diameter)
-        return obj_cache[o]
-
-    renderer = Renderer([]) if vsd else None
-    gt_records, est_records, details = [], [], []
-    widths = {}
     images = sorted(tgt_objs)
-    it = images
-    if progress:
-        from tqdm import tqdm
-
-        it = tqdm(images, desc="evaluating", unit="img")
-    for sc, im in it:
-        gts = ds.scene_gt(split, sc).get(im)
-        if gts is None:
+    widths, tasks = {}, []
+    for sc, im in images:  # input checks here, before any work (and any worker) starts
+        if ds.scene_gt(split, sc).get(im) is None:
             raise FloseInputError(ds.scene_dir(split, sc) / "scene_gt.json", f"target image {im} has no GT", "check the targets file")
-        cam = ds.scene_cameras(split, sc)[im]
-        depth = None
+        ds.scene_cameras(split, sc)[im]
         if vsd:
             p = ds.find_image(ds.scene_dir(split, sc), "depth", im)
             if p is None:
                 raise FloseInputError(ds.scene_dir(split, sc) / "depth" / f"{im:06d}.png", "depth image not found",
                                       "VSD needs the test depth (or evaluate with vsd=False)")
-            depth = read_depth(p, cam.depth_scale)
-            H, W = depth.shape
-        else:
-            W, H = cam.width, cam.height
-        widths[sc] = W
-        for g in gts:
-            vf = g.visib_fract if g.visib_fract is not None else 1.0
-            gt_records.append(bop19.GTRecord(sc, im, g.gt_id, g.obj_id, float(vf)))
-        for o in tgt_objs[(sc, im)]:
-            sel = selected[(sc, im, o)]
-            if not sel:
-                continue
-            od = obj_data(o)
-            if vsd and not renderer.has(o):
-                renderer.add_model(ds.model(o))
-            Re = np.stack([e.R for _, e in sel])
-            te = np.stack([e.t for _, e in sel])
-            errs = [dict() for _ in sel]
-            for g in gts:
-                if g.obj_id != o:
-                    continue
-                rd = _DepthRenderer(renderer, o, cam.K, W, H, od["radius"]) if vsd else None
-                pes = calc_pose_errors_batch(
-                    Re, te, g.R, g.t, pts=od["pts"], Rs=od["Rs"], ts=od["ts"], K=cam.K, diameter=od["diameter"],
-                    depth_test=depth, render_depth=rd, delta=VSD_DELTA_MM, taus=VSD_TAUS, support_pts=od["support"])
-                for i, pe in enumerate(pes):
-                    errs[i][g.gt_id] = pe
-                    if return_details:
-                        est_id, e = sel[i]
-                        details.append(dict(scene_id=sc, im_id=im, obj_id=o, est_id=est_id, gt_id=g.gt_id, score=e.score,
-                                            mssd=pe.mssd, mspd=pe.mspd, vsd=list(pe.vsd) if pe.vsd is not None else None))
-            for (est_id, e), er in zip(sel, errs):
-                est_records.append(bop19.EstimateRecord(sc, im, o, est_id, e.score, er))
+        tasks.append((sc, im, {o: selected[(sc, im, o)] for o in tgt_objs[(sc, im)] if selected[(sc, im, o)]}))
+
+    if workers == 1 or len(tasks) < 2:
+        pool, outs = None, map(_ImageEvaluator(root, split, vsd, return_details), tasks)
+    else:
+        pool = ProcessPoolExecutor(max_workers=min(workers, len(tasks)), mp_context=mp.get_context("spawn"),
+                                   initializer=_worker_init, initargs=(str(root), split, vsd, return_details))
+        # contiguous chunks of images per task batch; map() yields in task order, so the merge is deterministic
+        outs = pool.map(_worker_run, tasks, chunksize=max(1, min(16, len(tasks) // (4 * workers))))
+    if progress:
+        from tqdm import tqdm
+
+        outs = tqdm(outs, total=len(tasks), desc="evaluating", unit="img")
+    gt_records, est_records, details = [], [], []
+    try:
+        for (sc, _im, _), (W, g_rec, e_rec, det) in zip(tasks, outs):
+            widths[sc] = W  # the image width for MSPD, from the depth image when VSD reads it
+            gt_records += g_rec
+            est_records += e_rec
+            details += det
+    finally:
+        if pool is not None:
+            pool.shutdown(cancel_futures=True)
     scores = bop19.compute_scores(targets, gt_records, est_records, {o: i.diameter for o, i in info.items()},
                                   im_width=widths, n_top=n_top, visib_gt_min=visib_gt_min)
     scores["bop19_average_time_per_image"] = average_time_per_image(ests)

@@ -94,6 +94,13 @@ class ModelScene:
             o3d.core.Tensor(model.faces.astype(np.uint32)),
         )
 
+    def cast_t(self, rays: np.ndarray, nthreads: int = 0) -> np.ndarray:
+        """Hit distance only: rays (P, 6) float32 ``[o, d]`` in the model frame -> (P,) float32 (inf = no hit).
+        nthreads: ray-casting threads (0 = Open3D's choice); the values do not depend on it."""
+        import open3d as o3d
+
+        return self.scene.cast_rays(o3d.core.Tensor(rays), nthreads=nthreads)["t_hit"].numpy()
+
     def cast(self, origins: np.ndarray, dirs: np.ndarray):
         import open3d as o3d
 
@@ -113,8 +120,11 @@ class ModelScene:
 class Renderer:
     """Renders posed object models. Build once per set of models; render many poses cheaply.
 
-    models: the objects, keyed by obj_id.
+    models: the objects, keyed by obj_id. ``ray_threads``: threads of :meth:`render_depth_batch`'s ray cast (0 =
+    Open3D's choice; 1 in each process of a parallel evaluation).
     """
+
+    ray_threads: int = 0
 
     def __init__(self, models: dict[int, ObjectModel] | list[ObjectModel]):
         if isinstance(models, dict):
@@ -244,3 +254,33 @@ class Renderer:
         out = self.render(K, width, height, [(obj_id, R, t)], window=window, pixel_offset=pixel_offset,
                           want_geometry=False)
         return out.depth
+
+    def render_depth_batch(self, obj_id: int, Rs, ts, K, windows, pixel_offset: float = 0.0) -> list[np.ndarray]:
+        """Depth only of one object in N poses, each over its own window, with one ray cast for all.
+
+        Rs (N, 3, 3), ts (N, 3) mm; windows: N ``(x0, y0, x1, y1)`` (x1, y1 exclusive, non-empty). Returns N
+        (h_i, w_i) float32 z-depth maps (mm, 0 = background), equal bit for bit to :meth:`render_depth` of each pose
+        over the same window (same rays, same float32 products; only the cast is shared).
+        """
+        sc = self._scenes[int(obj_id)]
+        K = np.asarray(K, dtype=np.float64)
+        parts, shapes = [], []
+        for R, t, (x0, y0, x1, y1) in zip(Rs, ts, windows):
+            R = np.asarray(R, dtype=np.float64)
+            t = np.asarray(t, dtype=np.float64).reshape(3)
+            ys, xs = np.mgrid[y0:y1, x0:x1]
+            d_cam = pixel_rays(K, xs.ravel(), ys.ravel(), pixel_offset).astype(np.float32)
+            rays = np.empty((len(d_cam), 6), dtype=np.float32)
+            rays[:, :3] = (-R.T @ t).astype(np.float32)
+            rays[:, 3:] = d_cam @ R.astype(np.float32)
+            parts.append(rays)
+            shapes.append((y1 - y0, x1 - x0))
+        if not parts:
+            return []
+        t_hit = sc.cast_t(np.concatenate(parts) if len(parts) > 1 else parts[0], self.ray_threads)
+        depth = np.where(np.isfinite(t_hit), t_hit, np.float32(0.0)).astype(np.float32)
+        out, p0 = [], 0
+        for h, w in shapes:
+            out.append(depth[p0:p0 + h * w].reshape(h, w))
+            p0 += h * w
+        return out
