@@ -45,13 +45,22 @@ def test_vsd_against_gt_equals_vsd_per_estimate(name, cost):
         moved = np.roll(d_gt, -14, axis=0)
         cands = [d_est, d_gt, np.roll(d_est, 9, axis=1), moved + np.float32(20) * (moved > 0), np.zeros_like(d_gt)]
         assert all(d.dtype == np.float32 for d in cands)  # as renders are
-        dist_test = V.image_dist(d_test, K)
-        for gt_render in (d_gt, np.zeros_like(d_gt)):
+        part = V.test_dist(d_test, K, (5, 3, d_test.shape[1] - 2, d_test.shape[0] - 4))  # a part: the rest ignored
+        np.testing.assert_array_equal(part[0], V.image_dist(d_test, K)[3:-4, 5:-2])
+        for gt_render, dist_test in ((d_gt, V.image_dist(d_test, K)), (np.zeros_like(d_gt), V.image_dist(d_test, K)),
+                                     (d_gt, part)):
+            if dist_test is part:  # the reference sees the same part of the image
+                x0, y0 = part[1]
+                ref_win = (slice(y0, y0 + part[0].shape[0]), slice(x0, x0 + part[0].shape[1]))
+            else:
+                ref_win = (slice(None), slice(None))
             st = V.gt_state(_crop(gt_render), dist_test, K, VSD_DELTA_MM)
             got = V.vsd_against_gt(st, [_crop(d) for d in cands] + [None], dist_test, K, VSD_DELTA_MM, VSD_TAUS,
                                    diameter, cost=cost)
+            off = (ref_win[1].start or 0, ref_win[0].start or 0)
             for b, d in enumerate(cands + [np.zeros_like(d_gt)]):
-                ref = M.vsd_from_depths(d, gt_render, d_test, K, VSD_DELTA_MM, VSD_TAUS, diameter, cost=cost)
+                ref = M.vsd_from_depths(d[ref_win], gt_render[ref_win], d_test[ref_win], K, VSD_DELTA_MM, VSD_TAUS,
+                                        diameter, cost=cost, offset=off)
                 assert got[b].tolist() == ref, (c["case_id"], b)
 
 
@@ -65,11 +74,11 @@ def test_batched_tight_window_renders_equal_render_depth():
     for c in vec.model_cases[::4]:
         o, K = c["obj_id"], _K(c)
         pts = ds.model(o).vertices
-        radius, bounds = float(np.linalg.norm(pts, axis=1).max()), np.stack([pts.min(0), pts.max(0)])
+        radius, hull = float(np.linalg.norm(pts, axis=1).max()), M.mssd_support_points(pts)
         Rg, tg = _pose(c, "gt")
         poses = [(Rg, tg)] + [(axis_angle_to_R(rng.normal(size=3), rng.uniform(0, np.pi)) @ Rg,
                                tg + rng.normal(size=3) * 40) for _ in range(5)]
-        wins = [V.render_window(K, R, t, bounds, radius, c["width"], c["height"]) for R, t in poses]
+        wins = [V.render_window(K, R, t, hull, radius, c["width"], c["height"]) for R, t in poses]
         keep = [i for i, w in enumerate(wins) if w is not None]
         got = rend.render_depth_batch(o, [poses[i][0] for i in keep], [poses[i][1] for i in keep], K,
                                       [wins[i] for i in keep], pixel_offset=BOP_RENDER_PIXEL_OFFSET)

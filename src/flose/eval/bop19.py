@@ -240,7 +240,11 @@ def localization_recall(matched: Mapping, valid: Mapping, gt_obj: Mapping, n_top
 
     gt_obj: {(scene_id, im_id, gt_id): obj_id}.
     """
-    obj_tars = _target_counts(valid, gt_obj, n_top)
+    return _recall(matched, valid, gt_obj, _target_counts(valid, gt_obj, n_top))
+
+
+def _recall(matched: Mapping, valid: Mapping, gt_obj: Mapping, obj_tars: Mapping):
+    """:func:`localization_recall` with the targets per object (:func:`_target_counts`) given."""
     obj_tps: dict = defaultdict(int)
     for key in matched:
         if valid.get(key, False):
@@ -321,7 +325,7 @@ def compute_scores(
         recs, objs = [], []
         for th in ths:
             matched = _match_groups(groups, valid, error_fn, float(th))
-            r, obj_r, _ = localization_recall(matched, valid, gt_obj, n_top)
+            r, obj_r, _ = _recall(matched, valid, gt_obj, obj_n)  # the target counts once, not per threshold
             recs.append(r)
             objs.append(obj_r)
         return recs, objs

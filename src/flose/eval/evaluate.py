@@ -44,7 +44,7 @@ class _ImageEvaluator:
     """Raw errors of the selected estimates of one image at a time (what a ``--workers`` process runs).
 
     Holds the dataset reader, the renderer and the per-object data (vertices, symmetries, MSSD support points,
-    bounding radius and box), all built on first use. ``__call__((sc, im, {obj_id: [(est_id, Estimate)]}))`` returns
+    bounding radius), all built on first use. ``__call__((sc, im, {obj_id: [(est_id, Estimate)]}))`` returns
     ``(image width px, gt_records, est_records, details)`` of that image; the values do not depend on which process computes them.
     """
 
@@ -63,14 +63,14 @@ class _ImageEvaluator:
             pts = m.vertices
             self.objs[o] = dict(pts=pts, Rs=Rs, ts=ts, support=metrics.mssd_support_points(pts),
                                 radius=float(np.linalg.norm(pts, axis=1).max()),
-                                bounds=np.stack([pts.min(0), pts.max(0)]), diameter=self.ds.models_info[o].diameter)
+                                diameter=self.ds.models_info[o].diameter)
             if self.vsd and not self.renderer.has(o):
                 self.renderer.add_model(m)
         return self.objs[o]
 
     def _renders(self, o: int, od: dict, Rs, ts, K, W: int, H: int) -> list:
         """Depth renders ``(crop, (x0, y0))`` (None: outside the image) of object o in poses Rs (N, 3, 3), ts (N, 3)."""
-        wins = [vsd_mod.render_window(K, R, t, od["bounds"], od["radius"], W, H) for R, t in zip(Rs, ts)]
+        wins = [vsd_mod.render_window(K, R, t, od["support"], od["radius"], W, H) for R, t in zip(Rs, ts)]
         idx = [i for i, w in enumerate(wins) if w is not None]
         depths = self.renderer.render_depth_batch(o, [Rs[i] for i in idx], [ts[i] for i in idx], K,
                                                   [wins[i] for i in idx], pixel_offset=BOP_RENDER_PIXEL_OFFSET)
@@ -85,7 +85,6 @@ class _ImageEvaluator:
         gts = ds.scene_gt(split, sc)[im]
         cam = ds.scene_cameras(split, sc)[im]
         K = cam.K
-        dist_test = None
         W, H = cam.width, cam.height
         if self.vsd:
             depth = read_depth(ds.find_image(ds.scene_dir(split, sc), "depth", im), cam.depth_scale)
@@ -99,6 +98,7 @@ class _ImageEvaluator:
             te = np.stack([e.t for _, e in sel])
             gts_o = [g for g in gts if g.obj_id == o]
             errs = [dict() for _ in sel]
+            dist_test = None
             if self.vsd and gts_o:
                 # VSD shortcut per (estimate, GT); each estimate and each GT rendered once, in one ray cast each
                 need = np.array([[metrics.sphere_projections_overlap(0.5 * od["diameter"], t, g.t) for g in gts_o]
@@ -106,15 +106,18 @@ class _ImageEvaluator:
                 ei, gi = np.nonzero(need.any(axis=1))[0], np.nonzero(need.any(axis=0))[0]
                 r_est = dict(zip(ei, self._renders(o, od, Re[ei], te[ei], K, W, H)))
                 r_gt = dict(zip(gi, self._renders(o, od, [gts_o[j].R for j in gi], [gts_o[j].t for j in gi], K, W, H)))
-                if dist_test is None and len(gi):
-                    dist_test = vsd_mod.image_dist(depth, K)
+                wins = [r[1] + (r[1][0] + r[0].shape[1], r[1][1] + r[0].shape[0])
+                        for r in list(r_est.values()) + list(r_gt.values()) if r is not None]
+                if len(gi) and wins:  # the test distances on the union of the render windows
+                    dist_test = vsd_mod.test_dist(depth, K, (min(w[0] for w in wins), min(w[1] for w in wins),
+                                                             max(w[2] for w in wins), max(w[3] for w in wins)))
             for j, g in enumerate(gts_o):
                 pes = calc_pose_errors_batch(Re, te, g.R, g.t, pts=od["pts"], Rs=od["Rs"], ts=od["ts"], K=K,
                                              diameter=od["diameter"], support_pts=od["support"])
                 if self.vsd:
                     vs = np.ones((len(sel), len(VSD_TAUS)))
                     rows = np.nonzero(need[:, j])[0]
-                    if len(rows):
+                    if len(rows) and dist_test is not None:
                         st = vsd_mod.gt_state(r_gt[j], dist_test, K, VSD_DELTA_MM)
                         vs[rows] = vsd_mod.vsd_against_gt(st, [r_est[b] for b in rows], dist_test, K, VSD_DELTA_MM,
                                                           VSD_TAUS, od["diameter"])

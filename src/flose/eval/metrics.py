@@ -179,6 +179,20 @@ def _fps_order(pts: np.ndarray, k: int) -> np.ndarray:
     return np.array(idx, dtype=np.int64)
 
 
+_FPS_CACHE: dict = {}
+
+
+def _fps_order_cached(pts: np.ndarray, k: int) -> np.ndarray:
+    """:func:`_fps_order`, remembered per point set (one per object in an evaluation; the same indices)."""
+    key = (k, pts.shape, pts.tobytes())
+    hit = _FPS_CACHE.get(key)
+    if hit is None:
+        if len(_FPS_CACHE) >= 64:
+            _FPS_CACHE.clear()
+        hit = _FPS_CACHE[key] = _fps_order(pts, k)
+    return hit
+
+
 class _PairEval:
     """Per-vertex squared errors of (estimate b, symmetry s) pairs.
 
@@ -301,7 +315,7 @@ def _min_sym_max_vertex(ev: _PairEval, B: int, S: int, X: np.ndarray, k0: int = 
         s = np.tile(np.arange(S), B)
         return np.sqrt(ev.max_sqerr(b, s, X).reshape(B, S).min(axis=1))
 
-    order_pts = _fps_order(X, k1)
+    order_pts = _fps_order_cached(X, k1)
     X0 = X[order_pts[:k0]]
     if ev.shared_gt:
         LB = ev.lower_bounds(X0)
