@@ -43,8 +43,10 @@ def estimates(root: Path, kind: str):
     ds = BopDataset(root, models_dir="models_eval" if (root / "models_eval").is_dir() else None)
     per, deg = (13, 10.0) if kind == "vectors" else (1, 5.0)
     out = []
-    for sc, im in sorted({(t.scene_id, t.im_id) for t in ds.targets("test")}):
-        objs = {t.obj_id for t in ds.targets("test") if (t.scene_id, t.im_id) == (sc, im)}
+    objs_of: dict = {}
+    for t in ds.targets("test"):
+        objs_of.setdefault((t.scene_id, t.im_id), set()).add(t.obj_id)
+    for (sc, im), objs in sorted(objs_of.items()):
         for g in ds.scene_gt("test", sc)[im]:
             if g.obj_id not in objs:
                 continue

@@ -78,7 +78,7 @@ def test_batched_tight_window_renders_equal_render_depth():
         Rg, tg = _pose(c, "gt")
         poses = [(Rg, tg)] + [(axis_angle_to_R(rng.normal(size=3), rng.uniform(0, np.pi)) @ Rg,
                                tg + rng.normal(size=3) * 40) for _ in range(5)]
-        wins = [V.render_window(K, R, t, hull, radius, c["width"], c["height"]) for R, t in poses]
+        wins = V.render_windows(K, [p[0] for p in poses], [p[1] for p in poses], hull, radius, c["width"], c["height"])
         keep = [i for i, w in enumerate(wins) if w is not None]
         got = rend.render_depth_batch(o, [poses[i][0] for i in keep], [poses[i][1] for i in keep], K,
                                       [wins[i] for i in keep], pixel_offset=BOP_RENDER_PIXEL_OFFSET)

@@ -70,7 +70,7 @@ class _ImageEvaluator:
 
     def _renders(self, o: int, od: dict, Rs, ts, K, W: int, H: int) -> list:
         """Depth renders ``(crop, (x0, y0))`` (None: outside the image) of object o in poses Rs (N, 3, 3), ts (N, 3)."""
-        wins = [vsd_mod.render_window(K, R, t, od["support"], od["radius"], W, H) for R, t in zip(Rs, ts)]
+        wins = vsd_mod.render_windows(K, Rs, ts, od["support"], od["radius"], W, H) if len(Rs) else []
         idx = [i for i, w in enumerate(wins) if w is not None]
         depths = self.renderer.render_depth_batch(o, [Rs[i] for i in idx], [ts[i] for i in idx], K,
                                                   [wins[i] for i in idx], pixel_offset=BOP_RENDER_PIXEL_OFFSET)
@@ -105,7 +105,8 @@ class _ImageEvaluator:
                                  for t in te], dtype=bool).reshape(len(sel), len(gts_o))
                 ei, gi = np.nonzero(need.any(axis=1))[0], np.nonzero(need.any(axis=0))[0]
                 r_est = dict(zip(ei, self._renders(o, od, Re[ei], te[ei], K, W, H)))
-                r_gt = dict(zip(gi, self._renders(o, od, [gts_o[j].R for j in gi], [gts_o[j].t for j in gi], K, W, H)))
+                r_gt = dict(zip(gi, self._renders(o, od, np.array([gts_o[j].R for j in gi]).reshape(-1, 3, 3),
+                                                  np.array([gts_o[j].t for j in gi]).reshape(-1, 3), K, W, H)))
                 wins = [r[1] + (r[1][0] + r[0].shape[1], r[1][1] + r[0].shape[0])
                         for r in list(r_est.values()) + list(r_gt.values()) if r is not None]
                 if len(gi) and wins:  # the test distances on the union of the render windows

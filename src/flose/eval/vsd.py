@@ -13,7 +13,7 @@ test depth, the GT render and the estimate render, then loops over the taus. Eve
 The pixels of the intersection are visited in the same row-major order as in the common window, so even the
 ``tlinear`` sum is the same float. Units: depths and distances in mm, K (3, 3) pixels, errors in [0, 1].
 
-Render windows: :func:`render_window` gives a window containing the object's silhouette that is usually much smaller
+Render windows: :func:`render_windows` gives a window containing the object's silhouette that is usually much smaller
 than the projected bounding sphere: the bounding box of the projected vertices of the model's convex hull. VSD does
 not depend on the window as long as it contains the silhouette (pixels outside render 0).
 
@@ -31,7 +31,7 @@ import numpy as np
 from flose.geometry.camera import sphere_bbox
 from flose.eval.metrics import _visib_mask, depth_to_dist
 
-__all__ = ["GTState", "image_dist", "test_dist", "gt_state", "vsd_against_gt", "render_window"]
+__all__ = ["GTState", "image_dist", "test_dist", "gt_state", "vsd_against_gt", "render_windows"]
 
 
 def image_dist(depth_test: np.ndarray, K) -> np.ndarray:
@@ -165,31 +165,35 @@ def vsd_against_gt(
     return out
 
 
-def render_window(K, R, t, hull_pts: np.ndarray, radius: float, width: int, height: int, margin: int = 2):
-    """Pixel window ``(x0, y0, x1, y1)`` (end exclusive) containing every pixel whose ray hits the model in pose
-    (R (3, 3), t (3,) mm), for samples at up to 1 px from the pixel index (any pixel offset in [0, 1)).
+def render_windows(K, Rs, ts, hull_pts: np.ndarray, radius: float, width: int, height: int, margin: int = 2) -> list:
+    """Per pose (Rs (N, 3, 3), ts (N, 3) mm) a pixel window ``(x0, y0, x1, y1)`` (end exclusive) containing every
+    pixel whose ray hits the model, for samples at up to 1 px from the pixel index (any pixel offset in [0, 1)); None
+    where the object is outside the image.
 
     hull_pts: (V', 3) mm, points whose convex hull contains the model (its vertices, or their hull's vertices:
     :func:`flose.eval.metrics.mssd_support_points`); radius: the largest vertex norm (mm). A hit point lies in that
     hull, so its projection lies in the hull of the projected points: the window is their bounding box (plus
     ``margin`` px), intersected with the projected bounding sphere's window
-    (:func:`flose.geometry.camera.sphere_bbox`, used alone when a point is not in front of the camera). None if the
-    object is outside the image.
+    (:func:`flose.geometry.camera.sphere_bbox`, used alone for a pose with a point not in front of the camera).
     """
     K = np.asarray(K, dtype=np.float64).reshape(3, 3)
-    t = np.asarray(t, dtype=np.float64).reshape(3)
-    win = sphere_bbox(t, radius, K, width, height, margin=margin)
-    if win is None:
-        return None
-    cam = np.asarray(hull_pts, dtype=np.float64) @ np.asarray(R, dtype=np.float64).reshape(3, 3).T + t
-    if not np.all(cam[:, 2] > 1e-6):
-        return win
-    uv = cam @ K.T
-    u, v = uv[:, 0] / uv[:, 2], uv[:, 1] / uv[:, 2]
-    x0 = max(win[0], int(np.floor(u.min())) - margin)
-    y0 = max(win[1], int(np.floor(v.min())) - margin)
-    x1 = min(win[2], int(np.ceil(u.max())) + margin + 1)
-    y1 = min(win[3], int(np.ceil(v.max())) + margin + 1)
-    if x0 >= x1 or y0 >= y1:
-        return None
-    return (x0, y0, x1, y1)
+    Rs = np.asarray(Rs, dtype=np.float64).reshape(-1, 3, 3)
+    ts = np.asarray(ts, dtype=np.float64).reshape(-1, 3)
+    X = np.asarray(hull_pts, dtype=np.float64)
+    cam = np.einsum("vj,nij->nvi", X, Rs) + ts[:, None, :]  # (N, V', 3)
+    ok = np.all(cam[..., 2] > 1e-6, axis=1)
+    z = np.where(cam[..., 2] > 1e-6, cam[..., 2], 1.0)
+    u = (cam @ K[0]) / z
+    v = (cam @ K[1]) / z
+    lo_u, hi_u = np.floor(u.min(axis=1)) - margin, np.ceil(u.max(axis=1)) + margin + 1
+    lo_v, hi_v = np.floor(v.min(axis=1)) - margin, np.ceil(v.max(axis=1)) + margin + 1
+    out = []
+    for n in range(len(ts)):
+        win = sphere_bbox(ts[n], radius, K, width, height, margin=margin)
+        if win is not None and ok[n]:
+            win = (max(win[0], int(lo_u[n])), max(win[1], int(lo_v[n])), min(win[2], int(hi_u[n])),
+                   min(win[3], int(hi_v[n])))
+            if win[0] >= win[2] or win[1] >= win[3]:
+                win = None
+        out.append(win)
+    return out

@@ -264,19 +264,24 @@ class Renderer:
         """
         sc = self._scenes[int(obj_id)]
         K = np.asarray(K, dtype=np.float64)
+        windows = [tuple(int(v) for v in w) for w in windows]
+        if not windows:
+            return []
+        # the rays of the union of the windows, once (each pixel's ray depends on that pixel only)
+        ux0, uy0 = min(w[0] for w in windows), min(w[1] for w in windows)
+        ux1, uy1 = max(w[2] for w in windows), max(w[3] for w in windows)
+        ys, xs = np.mgrid[uy0:uy1, ux0:ux1]
+        d_all = pixel_rays(K, xs, ys, pixel_offset).astype(np.float32)  # (h, w, 3)
         parts, shapes = [], []
         for R, t, (x0, y0, x1, y1) in zip(Rs, ts, windows):
             R = np.asarray(R, dtype=np.float64)
             t = np.asarray(t, dtype=np.float64).reshape(3)
-            ys, xs = np.mgrid[y0:y1, x0:x1]
-            d_cam = pixel_rays(K, xs.ravel(), ys.ravel(), pixel_offset).astype(np.float32)
+            d_cam = d_all[y0 - uy0:y1 - uy0, x0 - ux0:x1 - ux0].reshape(-1, 3)
             rays = np.empty((len(d_cam), 6), dtype=np.float32)
             rays[:, :3] = (-R.T @ t).astype(np.float32)
             rays[:, 3:] = d_cam @ R.astype(np.float32)
             parts.append(rays)
             shapes.append((y1 - y0, x1 - x0))
-        if not parts:
-            return []
         t_hit = sc.cast_t(np.concatenate(parts) if len(parts) > 1 else parts[0], self.ray_threads)
         depth = np.where(np.isfinite(t_hit), t_hit, np.float32(0.0)).astype(np.float32)
         out, p0 = [], 0
