@@ -81,10 +81,10 @@ def growth(sizes, values) -> float | None:
 def synth(out: Path, scenes: int, per_scene: int, seed: int, split: str, width: int = 640, height: int = 480) -> Path:
     """A synthetic BOP split (generated when absent)."""
     if not (out / split).is_dir():
-        from flose.synth import generate_dataset
+        from flose.synth import SynthConfig, generate_dataset
 
-        generate_dataset(out, scenes=scenes, images_per_scene=per_scene, seed=seed, splits=(split,), width=width,
-                         height=height, overwrite=True)
+        generate_dataset(out, scenes=scenes, images_per_scene=per_scene, seed=seed, splits=(split,),
+                         config=SynthConfig(width=width, height=height), overwrite=True)
     return out
 
 

@@ -7,9 +7,9 @@ split repeated until it has at least ``--targets`` targets, plus a results CSV o
     /usr/bin/time -v flose evaluate --dataset DST --results DST/perturbed_synth-test.csv --out scores.json
 
 Copy k of scene s gets scene id ``k * S + s`` (S = the source's scene count): its JSON files are copied, its image
-folders (rgb, depth, masks) are symbolic links to the source's, the models folder is a link too. Repeated scenes
-score the same errors as their source (same images, same perturbation draw only if the seeds agree: they do not,
-the estimates are drawn per copy), so the split exercises the evaluator at scale, not new geometry.
+folders (rgb, depth, masks) are symbolic links to the source's, the models folder is a link too. A copy has its
+source's images and GT but its own random perturbations (drawn per copy), so the split exercises the evaluator at
+scale, not new geometry.
 """
 
 from __future__ import annotations

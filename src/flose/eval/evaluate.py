@@ -45,7 +45,8 @@ class _ImageEvaluator:
 
     Holds the dataset reader, the renderer and the per-object data (vertices, symmetries, MSSD support points,
     bounding radius), all built on first use. ``__call__((sc, im, {obj_id: [(est_id, Estimate)]}))`` returns
-    ``(image width px, gt_records, est_records, details)`` of that image; the values do not depend on which process computes them.
+    ``(image width px, gt_records, est_records, details)`` of that image; the values do not depend on which process
+    computes them.
     """
 
     def __init__(self, root: Path, split: str, vsd: bool, return_details: bool, ray_threads: int = 0):
@@ -230,7 +231,7 @@ def evaluate_results(
     for sc, im in images:  # input checks here, before any work (and any worker) starts
         if ds.scene_gt(split, sc).get(im) is None:
             raise FloseInputError(ds.scene_dir(split, sc) / "scene_gt.json", f"target image {im} has no GT", "check the targets file")
-        ds.scene_cameras(split, sc)[im]
+        ds.scene_cameras(split, sc)[im]  # the camera exists (KeyError here, as before, not in a worker)
         if vsd:
             p = ds.find_image(ds.scene_dir(split, sc), "depth", im)
             if p is None:
