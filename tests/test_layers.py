@@ -30,6 +30,9 @@ def _flose_imports(path: Path, me: str | None = None):
     """(lineno, imported module, is_top_level) for every import of a flose module in ``path`` (module ``me``)."""
     tree = ast.parse(path.read_text())
     top = {id(n) for n in tree.body}
+    for n in tree.body:  # `if TYPE_CHECKING:` at module level (flose/__init__.py's lazily loaded exports) counts as top
+        if isinstance(n, ast.If) and isinstance(n.test, ast.Name) and n.test.id == "TYPE_CHECKING":
+            top |= {id(m) for m in n.body}
     me = me or _module_name(path)
     pkg = me.split(".") if path.name == "__init__.py" else me.split(".")[:-1]
     for node in ast.walk(tree):
