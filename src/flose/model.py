@@ -105,12 +105,19 @@ class FloseModel(nn.Module):
 
     @torch.no_grad()
     def sample(self, batch: dict, steps: int, generator: torch.Generator | None = None,
-               cond: FlowCondition | None = None) -> torch.Tensor:
-        """K-step Euler from noise (t=1) to data (t=0): T_hat (B, N, 3) in the normalised query frame."""
+               cond: FlowCondition | None = None, chunk: int | None = None) -> torch.Tensor:
+        """K-step Euler from noise (t=1) to data (t=0): T_hat (B, N, 3) in the normalised query frame.
+
+        chunk: samples per forward pass (None: all at once). The noise is drawn for the whole batch first, so
+        the result does not depend on it; on a CPU smaller passes stay in the caches (docs/speed.md#flow)."""
         cond = cond if cond is not None else self.condition(batch)
         q = batch["q"]
         # the noise is drawn where the generator lives (CPU by default) and moved to the model's device, so the same
         # seed gives the same noise on every device
         gdev = generator.device if generator is not None else q.device
         x1 = torch.randn(q.shape[0], 2 * q.shape[1], 3, generator=generator, device=gdev).to(q.device)
-        return euler_sample(self.flow.velocity_fn(cond), x1, q, steps)
+        B = q.shape[0]
+        step = B if not chunk or chunk >= B else int(chunk)
+        parts = [euler_sample(self.flow.velocity_fn(FlowCondition(cond.h0[i:i + step], cond.n_query), target_only=True),
+                              x1[i:i + step], q[i:i + step], steps) for i in range(0, B, step)]
+        return parts[0] if len(parts) == 1 else torch.cat(parts, 0)

@@ -400,6 +400,27 @@ def test_euler_with_model_runs_no_grad():
     assert T_hat.shape == (2, 8, 3) and not T_hat.requires_grad
 
 
+@pytest.mark.parametrize("n_query, n_target", [(8, 8), (5, 9)])
+def test_target_only_forward_and_chunked_euler_match_the_full_pass(n_query, n_target):
+    """The sampler's shortcuts (only the T rows of the last block; a batch in chunks) give the full pass's T_hat
+    (up to float rounding: the matrix products have other shapes)."""
+    model = _randomize_zero_inits(FlowDiT(DiTConfig.preset("tiny", depth=2))).eval()
+    B, M = 4, n_query + n_target
+    feats, coords, normals, x_t, t = _inputs(B, M)  # 2M rows; the first M used
+    feats, coords, normals, x_t = feats[:, :M], coords[:, :M], normals[:, :M], x_t[:, :M]
+    cond = model.prepare(feats, coords, normals, n_query)
+    with torch.no_grad():
+        full = model(x_t, t, cond)
+        part = model(x_t, t, cond, target_only=True)
+        assert part.shape == (B, n_target, 3)
+        torch.testing.assert_close(part, full[:, n_query:], rtol=1e-5, atol=1e-6)
+        q = coords[:, :n_query]
+        ref = euler_sample(model.velocity_fn(cond), x_t, q, steps=2)
+        fast = torch.cat([euler_sample(model.velocity_fn(FlowCondition(cond.h0[i:i + 3], n_query), target_only=True),
+                                       x_t[i:i + 3], q[i:i + 3], steps=2) for i in range(0, B, 3)])
+        torch.testing.assert_close(fast, ref, rtol=1e-5, atol=1e-6)  # GEMM shapes differ: rounding
+
+
 # --------------------------------------------------------------------------------------------------
 # overfitting one fixed batch with the cpu preset
 # --------------------------------------------------------------------------------------------------

@@ -148,11 +148,14 @@ class DiTBlock(nn.Module):
         self.ff = GEGLU(D, cfg.ff_mult, cfg.dropout)
         self.ada = nn.Linear(D, 9 * D)  # evaluated in float32 by FlowDiT, outside autocast
 
-    def forward(self, h: Tensor, mod: Tensor, n_query: int) -> Tensor:
-        """``h (B, M, D)`` float32, ``mod (B, 9D)`` float32 = ``ada(SiLU(c))``."""
+    def forward(self, h: Tensor, mod: Tensor, n_query: int, target_only: bool = False) -> Tensor:
+        """``h (B, M, D)`` float32, ``mod (B, 9D)`` float32 = ``ada(SiLU(c))``. ``target_only``: return the T rows
+        ``[n_query:]`` only (the Q rows still serve as keys and values of the global attention), for a last block
+        whose Q rows nobody reads."""
         s1, c1, g1, s2, c2, g2, s3, c3, g3 = mod.chunk(9, dim=-1)
         h = h + g1.unsqueeze(1) * self.part_attn(modulate(layer_norm32(h), s1, c1), n_query).float()
-        h = h + g2.unsqueeze(1) * self.global_attn(modulate(layer_norm32(h), s2, c2)).float()
+        q0 = n_query if target_only else 0
+        h = h[:, q0:] + g2.unsqueeze(1) * self.global_attn(modulate(layer_norm32(h), s2, c2), queries_from=q0).float()
         h = h + g3.unsqueeze(1) * self.ff(modulate(layer_norm32(h), s3, c3)).float()
         return h
 
@@ -294,11 +297,14 @@ class FlowDiT(nn.Module):
         cond: FlowCondition | Tensor,
         n_query: int | None = None,
         check_xt: bool = True,
+        target_only: bool = False,
     ) -> Tensor:
         """Velocity ``v_hat (B, M, 3)`` float32 at positions ``x_t (B, M, 3)`` and time ``t`` (``(B,)`` or scalar).
 
         ``cond`` is a :class:`FlowCondition` (cached path; ``n_query`` is taken from it) or the full
         condition tensor ``C (B, M, 274)`` built with this ``x_t`` (``n_query`` then required).
+        ``target_only``: only the T rows, ``(B, M - n_query, 3)``, the same values as those rows of the full output
+        (the last block skips the Q rows' global-attention queries, feed-forward and head, which nothing else reads).
         """
         B, M, _ = x_t.shape
         if isinstance(cond, FlowCondition):
@@ -329,21 +335,29 @@ class FlowDiT(nn.Module):
             mods = [blk.ada(c) for blk in self.blocks]
             shift, scale = self.final_ada(c).chunk(2, dim=-1)
 
-        for blk, mod in zip(self.blocks, mods):
+        last = len(self.blocks) - 1
+        for i, (blk, mod) in enumerate(zip(self.blocks, mods)):
             if self.config.grad_checkpoint and self.training and torch.is_grad_enabled():
-                h = checkpoint(blk, h, mod, n_query, use_reentrant=False)
+                h = checkpoint(blk, h, mod, n_query, target_only and i == last, use_reentrant=False)
             else:
-                h = blk(h, mod, n_query)
+                h = blk(h, mod, n_query, target_only and i == last)
 
         with no_autocast(dev):
             return self.head(modulate(layer_norm32(h), shift, scale))
 
-    def velocity_fn(self, cond: FlowCondition) -> Callable[[Tensor, Tensor], Tensor]:
-        """``model_fn(x_t, t) -> v_hat`` bound to a prepared condition (for ``cfm_loss`` / ``euler_sample``)."""
-
+    def velocity_fn(self, cond: FlowCondition, target_only: bool = False) -> Callable[[Tensor, Tensor], Tensor]:
+        """``model_fn(x_t, t) -> v_hat`` bound to a prepared condition (for ``cfm_loss`` / ``euler_sample``).
+        ``target_only``: the Q rows of ``v_hat`` are 0 and only the T rows are computed (for the Euler sampler,
+        which resets the Q rows after every step)."""
 
         def fn(x_t: Tensor, t: Tensor) -> Tensor:
-            return output_to_velocity(self(x_t, t, cond), x_t, t, self.config.param, self.config.sigma_data)
+            if not target_only:
+                return output_to_velocity(self(x_t, t, cond), x_t, t, self.config.param, self.config.sigma_data)
+            nq = cond.n_query
+            x_T = x_t[:, nq:]
+            v = output_to_velocity(self(x_t, t, cond, target_only=True), x_T, t, self.config.param,
+                                   self.config.sigma_data)
+            return torch.cat((v.new_zeros(x_t.shape[0], nq, v.shape[-1]), v), dim=1)
 
         return fn
 

@@ -80,17 +80,22 @@ class Attention(nn.Module):
         self.k_norm = HeadNorm(self.head_dim, qk_norm)
         self.out = nn.Linear(dim, dim)
 
-    def _attend(self, qkv: Tensor) -> Tensor:
-        """``qkv (b, L, 3, H, hd) -> (b, L, H*hd)``."""
+    def _attend(self, qkv: Tensor, queries_from: int = 0) -> Tensor:
+        """``qkv (b, L, 3, H, hd) -> (b, L - queries_from, H*hd)``."""
         b, L = qkv.shape[:2]
         q, k, v = qkv.permute(2, 0, 3, 1, 4).unbind(0)  # (b, H, L, hd) each
+        q = q[:, :, queries_from:]
         q, k = self.q_norm(q).to(v.dtype), self.k_norm(k).to(v.dtype)
         o = Fn.scaled_dot_product_attention(q, k, v, dropout_p=self.dropout if self.training else 0.0)
-        return o.transpose(1, 2).reshape(b, L, -1)
+        return o.transpose(1, 2).reshape(b, L - queries_from, -1)
 
-    def forward(self, x: Tensor, n_query: int | None = None) -> Tensor:
+    def forward(self, x: Tensor, n_query: int | None = None, queries_from: int = 0) -> Tensor:
+        """``queries_from`` (global mode): only rows ``[queries_from:]`` ask (every row is still a key/value); the
+        output then has ``M - queries_from`` rows, each equal to the row of the full output."""
         B, M, D = x.shape
         qkv = self.qkv(x).view(B, M, 3, self.heads, self.head_dim)
+        if self.mode == "global" and queries_from:
+            return self.out(self._attend(qkv, queries_from))
         if self.mode == "global":
             o = self._attend(qkv)
         else:

@@ -62,6 +62,11 @@ class Proposer(Protocol):
     def __call__(self, batch: dict, cond, samples: list[PointSample], requests: list[PoseRequest]) -> np.ndarray: ...
 
 
+#: On a CPU the flow runs over at most this many points (samples x 2N) per forward pass: the activations then stay
+#: in the caches (the same T_hat as one pass; measured in docs/speed.md#flow).
+CPU_FLOW_POINTS = 4096
+
+
 class FlowProposer:
     """K-step Euler sampling of the flow model (noise drawn on the CPU from ``seed``, the same on every device)."""
 
@@ -70,7 +75,9 @@ class FlowProposer:
 
     def __call__(self, batch, cond, samples, requests) -> np.ndarray:
         g = torch.Generator(device="cpu").manual_seed(self.seed)
-        return self.model.sample(batch, self.steps, generator=g, cond=cond).float().cpu().numpy()
+        q = batch["q"]
+        chunk = max(1, CPU_FLOW_POINTS // (2 * q.shape[1])) if q.device.type == "cpu" else None
+        return self.model.sample(batch, self.steps, generator=g, cond=cond, chunk=chunk).float().cpu().numpy()
 
 
 def _resolve_device(name: str) -> torch.device:
