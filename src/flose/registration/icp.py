@@ -130,7 +130,8 @@ def icp_batch(jobs: list[IcpJob], params: SolverParams = SolverParams()) -> list
 
 
 #: model points returned per KD query when neighbours are reused (see :class:`_Batch`)
-CANDIDATES = 4
+import os as _os
+CANDIDATES = int(_os.environ.get("FLOSE_CAND", 4))
 
 
 class _Batch:
@@ -177,7 +178,7 @@ class _Batch:
         kc = CANDIDATES if params.icp_reuse_neighbours else 1
         self.cand = np.full((B, Nm, kc), -1, dtype=np.int64)
         self.bound = np.zeros((B, Nm))
-        self.acc = np.zeros((B, Nm))
+        self.x0 = np.zeros((B, Nm, 3))  # position of each point at its last KD query
         self.queried = np.zeros(B, dtype=np.int64)
         self._rows()
 
@@ -189,7 +190,7 @@ class _Batch:
 
     def _keep(self, keep: np.ndarray) -> None:
         """Drop the rows of the problems that stopped."""
-        for name in ("ns", "P", "valid", "R", "t", "dmax", "floor", "gid", "ids", "j", "cand", "bound", "acc", "X", "d",
+        for name in ("ns", "P", "valid", "R", "t", "dmax", "floor", "gid", "ids", "j", "cand", "bound", "x0", "X", "d",
                      "Y", "fit", "rmse", "queried"):
             setattr(self, name, getattr(self, name)[keep])
         self._rows()
@@ -215,7 +216,7 @@ class _Batch:
             found = np.isfinite(d)
             self.cand[bi, ni] = np.where(found, jj, -1)
             self.bound[bi, ni] = np.where(found[:, -1], d[:, -1], ub)
-            self.acc[bi, ni] = 0.0
+            self.x0[bi, ni] = pts
             self.j[bi, ni] = np.where(found[:, 0], jj[:, 0], -1)
 
     def _from_candidates(self) -> np.ndarray:
@@ -233,7 +234,8 @@ class _Batch:
         a = dc2.reshape(-1, k).argmin(1)
         m = np.sqrt(dc2.reshape(-1, k)[flat, a]).reshape(B, N)
         jn = C.reshape(-1, k)[flat, a].reshape(B, N)
-        slack = self.bound - self.acc
+        moved = self.X - self.x0
+        slack = self.bound - np.sqrt(np.einsum("bni,bni->bn", moved, moved))
         dm = self.dmax[:, None]
         exact = (m <= slack) | ((m >= dm) & (slack >= dm))
         self.j = np.where(exact, jn, self.j)  # jn = -1 where no candidate exists
@@ -306,10 +308,8 @@ class _Batch:
             self.R = dR @ self.R
             self.t = np.einsum("bij,bj->bi", dR, self.t) + dt
             fit, rmse = self.fit, self.rmse
-            X_old = self.X
             self._transform()
             if reuse:
-                self.acc += np.sqrt(((self.X - X_old) ** 2).sum(2))
                 sel = self._from_candidates()
             else:
                 sel = self.valid
