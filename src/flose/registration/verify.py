@@ -158,8 +158,10 @@ def appearance_agreement(points: np.ndarray, features: np.ndarray, R: np.ndarray
     t = np.asarray(t, dtype=np.float64).reshape(3)
     if len(P) == 0 or not np.all(np.isfinite(R)) or not np.all(np.isfinite(t)):
         return AppearanceCheck(0.0, 0.0, 0)
-    d, idx = model_tree.query((P - t) @ R)  # x_model = R^T (x_cam - t)
-    ok = d < radius_frac * float(diameter)
+    radius = radius_frac * float(diameter)
+    # x_model = R^T (x_cam - t); the bound only prunes the search (points beyond it are left out anyway)
+    d, idx = model_tree.query((P - t) @ R, distance_upper_bound=radius)
+    ok = d < radius
     if not ok.any():
         return AppearanceCheck(0.0, 0.0, 0)
     a, b = Ft[ok], Fq[idx[ok]]
