@@ -33,7 +33,8 @@ class InferenceConfig:
     steps: Euler steps K of the flow (t = 1 noise -> t = 0 data). hypotheses: flow samples H per object.
     points: target/query points N per flow sample (None: the checkpoint's training N). select: one of
     :data:`SELECTS`. refine: how many of an object's best hypotheses are refined by ICP on the dense target cloud
-    and chosen from again (0: off, the paper). refine_points: target points (inside the mask) of that refinement.
+    and chosen from again (0: off, the paper). refine_points: target points (inside the mask) of that refinement;
+    refine_iterations: its ICP iteration cap.
     flips: with ``refine``, also try each refined pose turned by 180
     degrees about the model's principal axes. draws: one of :data:`DRAWS`. solver: a
     :func:`flose.registration.solve.solve_pose` method; solver_params its settings (mm). seed: the noise and
@@ -49,6 +50,7 @@ class InferenceConfig:
     select: str = "depth+appearance"
     refine: int = 4
     refine_points: int = 1024
+    refine_iterations: int = 50
     flips: bool = True
     draws: str = "shared"
     solver: str = "ransac+icp"
@@ -75,6 +77,8 @@ class InferenceConfig:
             bad("refine", f"{self.refine!r} is negative", "use 0 (off) or e.g. 4")
         if not isinstance(self.refine_points, int) or not 16 <= self.refine_points <= 65536:
             bad("refine_points", f"{self.refine_points!r} is not in 16..65536", "use e.g. 1024")
+        if not isinstance(self.refine_iterations, int) or self.refine_iterations < 1:
+            bad("refine_iterations", f"{self.refine_iterations!r} is not a positive iteration cap", "use e.g. 50")
         if self.draws not in DRAWS:
             bad("draws", f"unknown point draws {self.draws!r}", f"use one of {', '.join(DRAWS)}")
         if self.solver not in available_methods():

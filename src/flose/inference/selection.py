@@ -33,9 +33,10 @@ from flose.samples import QuerySet, TargetCloud
 
 #: Observed points (inside the mask, evenly strided) the appearance agreement averages over.
 APPEARANCE_POINTS = 1024
-#: Dense refinement starts near a solution, so point-to-plane ICP converges in tens of iterations; the cap ends
-#: turned hypotheses that lead nowhere. How 50 was chosen: docs/inference.md#refinement-icp-cap.
-REFINE_ICP = {"icp_mode": "point_to_plane", "icp_iterations": 50}
+#: Dense refinement starts near a solution, so point-to-plane ICP converges in tens of iterations; the cap
+#: (``InferenceConfig.refine_iterations``) ends turned hypotheses that lead nowhere. How 50 was chosen:
+#: docs/inference.md#refinement-icp-cap.
+REFINE_ICP = {"icp_mode": "point_to_plane"}
 
 
 @dataclass
@@ -181,9 +182,10 @@ class DenseRefiner:
     the model's three principal axes) by one batched point-to-plane ICP of ``points`` dense mask points (how 1024
     was chosen: docs/inference.md#refinement-points), then chooses again with the selector."""
 
-    def __init__(self, top: int, flips: bool, params: SolverParams, seed: int, points: int = 1024):
+    def __init__(self, top: int, flips: bool, params: SolverParams, seed: int, points: int = 1024,
+                 iterations: int = 50):
         self.top, self.flips, self.params, self.seed = int(top), bool(flips), params, int(seed)
-        self.points = int(points)
+        self.points, self.iterations = int(points), int(iterations)
 
     def _dense_points(self, view: ObjectView) -> np.ndarray:
         tc = view.cloud
@@ -211,7 +213,7 @@ class DenseRefiner:
                 for Rs, ts in [(R, t)] + (turned_poses(R, t, *view.obj.axes) if self.flips else []):
                     groups[j].append((h, len(jobs)))
                     jobs.append(IcpJob(P, view.obj.index, *invert(Rs, ts)))
-        outs = icp_batch(jobs, self.params.replace(**REFINE_ICP)) if jobs else []
+        outs = icp_batch(jobs, self.params.replace(**REFINE_ICP, icp_iterations=self.iterations)) if jobs else []
         for j, members in groups.items():
             view, cand = views[j], hyps[j]
             refined = []
