@@ -30,9 +30,6 @@ def _flose_imports(path: Path, me: str | None = None):
     """(lineno, imported module, is_top_level) for every import of a flose module in ``path`` (module ``me``)."""
     tree = ast.parse(path.read_text())
     top = {id(n) for n in tree.body}
-    for n in tree.body:  # `if TYPE_CHECKING:` at module level (flose/__init__.py's lazily loaded exports) counts as top
-        if isinstance(n, ast.If) and isinstance(n.test, ast.Name) and n.test.id == "TYPE_CHECKING":
-            top |= {id(m) for m in n.body}
     me = me or _module_name(path)
     pkg = me.split(".") if path.name == "__init__.py" else me.split(".")[:-1]
     for node in ast.walk(tree):
@@ -121,3 +118,15 @@ def test_the_check_catches_a_violation(tmp_path):
     found = list(_flose_imports(p, "flose.geometry.probe"))
     assert (1, "flose.inference.estimator", True) in found and (4, "flose.io.files", False) in found
     assert _layer("flose.inference.estimator") > _layer("flose.geometry.probe")
+
+
+def test_the_lazy_public_names_match_all_and_the_stub():
+    """flose/__init__.py loads its public names on first use; __all__, the loader's table and the type stub
+    (__init__.pyi) name the same objects, and every one of them loads."""
+    import flose
+
+    stub = ast.parse(SRC.joinpath("flose", "__init__.pyi").read_text())
+    stubbed = {a.asname for n in stub.body if isinstance(n, ast.ImportFrom) for a in n.names}
+    assert set(flose.__all__) == set(flose._EXPORTS) | {"__version__"} == stubbed | {"__version__"}
+    for name in flose.__all__:
+        assert getattr(flose, name) is not None

@@ -13,12 +13,12 @@ See README.md for the command line and docs/ for the method, results and layout.
 from __future__ import annotations
 
 import importlib
-from typing import TYPE_CHECKING
 
 __version__ = "0.1.0"
 
-# The public names, loaded on first use (PEP 562): `import flose.eval.evaluate` or `flose --help` then does not
-# import torch and the networks through the inference API (an evaluation worker starts in a fraction of the time).
+# The public names, loaded on first use (PEP 562; their types for checkers and IDEs: __init__.pyi), so that
+# `import flose.eval.evaluate` does not import torch and the networks through the inference API (an evaluation
+# worker starts in a fraction of the time).
 _EXPORTS = {
     "FloseInputError": "flose.errors",
     "PRESETS": "flose.inference.config", "InferenceConfig": "flose.inference.config",
@@ -30,17 +30,9 @@ _EXPORTS = {
     "Camera": "flose.types", "ObjectModel": "flose.types",
 }
 
-__all__ = [*sorted(_EXPORTS), "__version__"]
-
-if TYPE_CHECKING:  # for type checkers and IDEs; at run time the names come from __getattr__
-    from flose.errors import FloseInputError
-    from flose.inference.config import PRESETS, InferenceConfig
-    from flose.inference.estimator import DEFAULT_CHECKPOINT, PoseEstimator
-    from flose.inference.example import load_example
-    from flose.inference.types import PoseEstimate, PoseRequest
-    from flose.io.bop import BopDataset, parse_camera, read_camera
-    from flose.io.mesh import load_mesh
-    from flose.types import Camera, ObjectModel
+__all__ = ["BopDataset", "Camera", "DEFAULT_CHECKPOINT", "FloseInputError", "InferenceConfig", "ObjectModel", "PRESETS",
+           "PoseEstimate", "PoseEstimator", "PoseRequest", "load_example", "load_mesh", "parse_camera", "read_camera",
+           "__version__"]
 
 
 def __getattr__(name: str):

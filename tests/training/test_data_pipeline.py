@@ -12,18 +12,9 @@ import torch
 from flose.checkpoint import load_safetensors
 from flose.config import FloseConfig
 from flose.errors import FloseInputError
-from flose.synth import SynthConfig, generate_dataset
 from flose.training import TrainData, train
 from flose.training import shards as sh
 from flose.training.loader import StepBatchSampler, make_loader
-
-
-@pytest.fixture(scope="module")
-def data(tmp_path_factory):
-    root = tmp_path_factory.mktemp("pipe") / "synth"
-    generate_dataset(root, scenes=1, images_per_scene=3, seed=5, splits=("train_pbr",),
-                     config=SynthConfig(width=320, height=240), progress=False)
-    return root
 
 
 @pytest.fixture(scope="module")

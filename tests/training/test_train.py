@@ -11,17 +11,8 @@ import torch
 import torch.multiprocessing as mp
 
 from flose.config import FloseConfig
-from flose.synth import SynthConfig, generate_dataset
 from flose.checkpoint import load_checkpoint, load_safetensors
 from flose.training import train
-
-
-@pytest.fixture(scope="module")
-def data(tmp_path_factory):
-    root = tmp_path_factory.mktemp("train") / "synth"
-    generate_dataset(root, scenes=1, images_per_scene=3, seed=5, splits=("train_pbr",),
-                     config=SynthConfig(width=320, height=240), progress=False)
-    return root
 
 
 def _cfg(**train_kw):
