@@ -22,6 +22,7 @@ from flose.eval.metrics import mssd
 from flose.geometry.mesh import mesh_fingerprint
 from flose.geometry.rigid import random_rotation, rotation_angle_deg
 from flose.geometry.symmetry import symmetry_transformations
+import flose.inference.selection as selection
 from flose.inference.config import InferenceConfig
 from flose.inference.estimator import PoseEstimator
 from flose.inference.dataset import predict_dataset
@@ -344,6 +345,26 @@ def test_refine_with_turns_recovers_a_turned_pose(setup):
     assert 0.0 <= fit.check <= 1.0 and fit.score == pytest.approx(fit.check)  # whatever the selection
     with pytest.raises(FloseInputError, match="refine"):
         paper(refine=-1)
+
+
+def test_refine_exit_skips_the_other_hypotheses_only_when_the_best_scores_enough(setup, monkeypatch):
+    """refine_exit: with the oracle flow the best hypothesis, refined with its turns, scores a high depth check, so
+    the others are not refined (4 ICPs instead of 8) and the pose is right; a threshold no pose reaches refines
+    all of them in two rounds and keeps exactly the pose of the one-round refinement."""
+    data, run = setup
+    ds, gt, req = _largest_request(data)
+    calls: list[int] = []
+    orig = selection.icp_batch
+    monkeypatch.setattr(selection, "icp_batch", lambda jobs, params: calls.append(len(jobs)) or orig(jobs, params))
+    kw = dict(steps=1, hypotheses=2, select="depth", refine=2, refine_merge=None)
+    (full,) = oracle(run, gt, **kw).estimate([req])
+    assert calls == [8]
+    calls.clear()
+    (quick,) = oracle(run, gt, refine_exit=0.5, **kw).estimate([req])
+    assert calls == [4] and quick.check >= 0.5 and _mssd_over_diameter(ds, gt, req, quick) < 0.05
+    calls.clear()
+    (late,) = oracle(run, gt, refine_exit=1.5, **kw).estimate([req])
+    assert calls == [4, 4] and np.array_equal(late.R, full.R) and np.array_equal(late.t, full.t)
 
 
 def test_turned_poses_keep_the_centre_and_turn_by_180_degrees():

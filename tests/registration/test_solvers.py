@@ -292,3 +292,36 @@ def test_fpfh_baseline_on_a_well_sampled_asymmetric_shape(objects):
     assert r.ok and rot < 2.0 and tr < 2.0, (rot, tr)
     assert r.fitness > 0.95
     assert set(r.seconds) >= {"features", "ransac", "icp", "total"}
+
+
+@pytest.mark.parametrize("mode", ["point_to_point", "point_to_plane"])
+def test_icp_merge_returns_the_result_of_the_problem_a_hypothesis_reaches(objects, mode):
+    """Hypotheses of one object (same target points, one group): starts that reach an earlier problem's pose stop
+    early and return exactly its result; the others, and every problem outside a group, are what they are alone;
+    groups are never mixed."""
+    rng = np.random.default_rng(5)
+    pr = make_problem(objects[1], rng, n=400, outlier_frac=0.1)
+    mi = ModelIndex(pr.Q, pr.Q_normals)
+    starts = []
+    for deg in (5, 6, 8, 170):  # three that converge to the same pose, one from far away
+        dR = axis_angle_to_R(rng.normal(size=3), np.radians(deg))
+        starts.append(compose(dR, rng.normal(size=3) * 3.0, pr.R_gt, pr.t_gt))
+    params = SolverParams(icp_mode=mode)
+    jobs = [IcpJob(pr.T, mi, R0, t0, group=0) for R0, t0 in starts]
+    jobs += [IcpJob(pr.T, mi, R0, t0, group=1) for R0, t0 in starts[:1]]  # another group: never merged into group 0
+    jobs += [IcpJob(pr.T, mi, R0, t0) for R0, t0 in starts[1:2]]  # no group
+    alone = icp_batch(jobs, params)
+    merged = icp_batch(jobs, params.replace(icp_merge=0.3))
+    m = [("the pose of problem" in o.message) for o in merged]
+    assert any(m[1:3]) and not m[0] and not any(m[4:])
+    for k, (a, o) in enumerate(zip(alone, merged)):
+        if m[k]:
+            ref = int(o.message.rsplit("problem ", 1)[1].split("'")[0])
+            assert ref < 4 and ref != k
+            assert np.array_equal(o.R, merged[ref].R) and np.array_equal(o.t, merged[ref].t)
+            assert o.iterations < a.iterations
+            assert rotation_angle_deg(o.R, a.R) < 1.0  # about where it would have stopped alone
+        else:
+            assert np.array_equal(o.R, a.R) and np.array_equal(o.t, a.t) and o.iterations == a.iterations
+    with pytest.raises(ValueError, match="icp_merge"):
+        SolverParams(icp_merge=0.0)

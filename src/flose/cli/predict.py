@@ -36,6 +36,9 @@ def predict(
     select: Optional[str] = typer.Option(None, "--select", help="fitness (the paper) | depth | depth+appearance: how one hypothesis is kept"),
     refine: Optional[int] = typer.Option(None, "--refine", help="refine the best R hypotheses (and their turns) on the dense cloud (0 = off, the paper)"),
     refine_points: Optional[int] = typer.Option(None, "--refine-points", help="target points of that refinement"),
+    refine_exit: Optional[float] = typer.Option(None, "--refine-exit", help="with --refine: keep an object's best refined "
+                                                "hypothesis without refining the others when it scores at least this "
+                                                "(faster, can lose accuracy: docs/speed.md#early-exit-of-the-refinement)"),
     flips: Optional[bool] = typer.Option(None, "--flips/--no-flips", help="with --refine: also try each refined pose turned 180 deg"),
     solver: Optional[str] = typer.Option(None, "--solver", help="svd | svd+icp | ransac | ransac+icp | fpfh+icp | ..."),
     seed: Optional[int] = typer.Option(None, "--seed"),
@@ -63,7 +66,7 @@ def predict(
     if device == "cuda" and int(os.environ.get("WORLD_SIZE", "1")) > 1:
         device = f"cuda:{int(os.environ.get('LOCAL_RANK', '0'))}"  # torchrun: one GPU per process
     cfg = inference_config(preset, steps=steps, hypotheses=hypotheses, points=points, select=select, refine=refine,
-                           refine_points=refine_points, flips=flips, solver=solver, seed=seed, threads=threads, device=device, precision=precision)
+                           refine_points=refine_points, refine_exit=refine_exit, flips=flips, solver=solver, seed=seed, threads=threads, device=device, precision=precision)
     c = console()
     # the inputs, the outputs and the device are checked before the model loads
     check_device(device)

@@ -34,7 +34,11 @@ class InferenceConfig:
     points: target/query points N per flow sample (None: the checkpoint's training N). select: one of
     :data:`SELECTS`. refine: how many of an object's best hypotheses are refined by ICP on the dense target cloud
     and chosen from again (0: off, the paper). refine_points: target points (inside the mask) of that refinement;
-    refine_iterations: its ICP iteration cap.
+    refine_iterations: its ICP iteration cap. refine_merge: an object's refined hypothesis that comes within this
+    fraction of the ICP distance of another's pose stops and takes its result (``SolverParams.icp_merge``; None:
+    off; how 0.1 was chosen: docs/speed.md#merging-icp-problems). refine_exit: an object whose best hypothesis,
+    refined with its turns, scores at least this (the selector's score) keeps it without refining the others (None:
+    all are refined; :class:`~flose.inference.selection.DenseRefiner`).
     flips: with ``refine``, also try each refined pose turned by 180
     degrees about the model's principal axes. draws: one of :data:`DRAWS`. solver: a
     :func:`flose.registration.solve.solve_pose` method; solver_params its settings (mm). seed: the noise and
@@ -51,6 +55,8 @@ class InferenceConfig:
     refine: int = 4
     refine_points: int = 1024
     refine_iterations: int = 50
+    refine_merge: float | None = 0.1
+    refine_exit: float | None = None
     flips: bool = True
     draws: str = "shared"
     solver: str = "ransac+icp"
@@ -79,6 +85,8 @@ class InferenceConfig:
             bad("refine_points", f"{self.refine_points!r} is not in 16..65536", "use e.g. 1024")
         if not isinstance(self.refine_iterations, int) or self.refine_iterations < 1:
             bad("refine_iterations", f"{self.refine_iterations!r} is not a positive iteration cap", "use e.g. 50")
+        if self.refine_merge is not None and not (isinstance(self.refine_merge, (int, float)) and self.refine_merge > 0):
+            bad("refine_merge", f"{self.refine_merge!r} is not a positive fraction", "leave it unset or use e.g. 0.1")
         if self.draws not in DRAWS:
             bad("draws", f"unknown point draws {self.draws!r}", f"use one of {', '.join(DRAWS)}")
         if self.solver not in available_methods():

@@ -139,7 +139,7 @@ class PoseEstimator:
                                   "but this checkpoint was trained without them", "use select='depth'", field="select")
         self.selector = make_selector(cfg.select)
         self.refiner = (DenseRefiner(cfg.refine, cfg.flips, cfg.solver_params, cfg.seed, cfg.refine_points,
-                                     cfg.refine_iterations)
+                                     cfg.refine_iterations, cfg.refine_merge, cfg.refine_exit)
                         if cfg.refine else None)
         self.proposer = proposer if proposer is not None else FlowProposer(self.model, cfg.steps, cfg.seed)
         self.cache_dir = Path(cache_dir) if cache_dir is not None else self._default_cache()

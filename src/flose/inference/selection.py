@@ -180,12 +180,19 @@ def make_selector(name: str) -> Selector:
 class DenseRefiner:
     """Refines the ``top`` best hypotheses of every object (and, with ``flips``, each turned by 180 degrees about
     the model's three principal axes) by one batched point-to-plane ICP of ``points`` dense mask points (how 1024
-    was chosen: docs/inference.md#refinement-points), then chooses again with the selector."""
+    was chosen: docs/inference.md#refinement-points), then chooses again with the selector.
+
+    ``exit``: refine the best hypothesis (and its turns) of every object first; an object whose best refined pose
+    then scores at least ``exit`` (the selector's score, the second entry of its key) keeps it, and only the
+    others get the rest refined, so they choose among all of them as without ``exit`` (how the value was chosen:
+    docs/speed.md#early-exit-of-the-refinement). ``merge``: ``SolverParams.icp_merge`` among an object's ICPs.
+    """
 
     def __init__(self, top: int, flips: bool, params: SolverParams, seed: int, points: int = 1024,
-                 iterations: int = 50):
+                 iterations: int = 50, merge: float | None = None, exit: float | None = None):
         self.top, self.flips, self.params, self.seed = int(top), bool(flips), params, int(seed)
-        self.points, self.iterations = int(points), int(iterations)
+        self.points, self.iterations, self.merge = int(points), int(iterations), merge
+        self.exit = None if exit is None else float(exit)
 
     def _dense_points(self, view: ObjectView) -> np.ndarray:
         tc = view.cloud
@@ -198,34 +205,43 @@ class DenseRefiner:
     def refine(self, selector: Selector, views: Sequence[ObjectView], hyps: Sequence[Sequence[Hypothesis]]) -> list[Hypothesis]:
         """One kept hypothesis per object view (``hyps[j]``: the H hypotheses of ``views[j]``)."""
         picks: list[Hypothesis | None] = [None] * len(views)
-        groups: dict[int, list[tuple[int, int]]] = {}
-        jobs: list[IcpJob] = []
+        ranked: dict[int, list[int]] = {}
         for j, (view, cand) in enumerate(zip(views, hyps)):
             keys = selector.keys(view, cand)
             top = [h for h in sorted(range(len(cand)), key=lambda h: keys[h], reverse=True)[:self.top] if cand[h].pose.ok]
-            if not top:  # nothing to refine: the solver's fallback of the first hypothesis
+            if top:
+                ranked[j] = top
+            else:  # nothing to refine: the solver's fallback of the first hypothesis
                 picks[j] = cand[0]
-                continue
-            P = self._dense_points(view)
-            groups[j] = []
-            for h in top:
-                R, t = cand[h].pose.model_to_camera()
-                for Rs, ts in [(R, t)] + (turned_poses(R, t, *view.obj.axes) if self.flips else []):
-                    groups[j].append((h, len(jobs)))
-                    jobs.append(IcpJob(P, view.obj.index, *invert(Rs, ts)))
-        outs = icp_batch(jobs, self.params.replace(**REFINE_ICP, icp_iterations=self.iterations)) if jobs else []
-        for j, members in groups.items():
-            view, cand = views[j], hyps[j]
-            refined = []
-            for h, k in members:
-                src, o = cand[h], outs[k]
-                res = np.linalg.norm(src.T_mm @ o.R.T + o.t - src.T_hat_mm, axis=1) < self.params.ransac_threshold(view.request.diameter)
-                p = src.pose
-                refined.append(Hypothesis(
-                    PoseResult(o.R, o.t, float(res.mean()), int(res.sum()), o.fitness, o.rmse,
-                               iterations={**p.iterations, "refine_icp": o.iterations}, seconds=p.seconds,
-                               method=p.method + "+refine", ok=p.ok, message=p.message, inliers=res,
-                               info={**p.info, "refined_from": h}),
-                    source=h, T_mm=src.T_mm, T_hat_mm=src.T_hat_mm))
-            picks[j] = refined[choose(selector, view, refined)]
+        points = {j: self._dense_points(views[j]) for j in ranked}
+        refined: dict[int, list[Hypothesis]] = {j: [] for j in ranked}
+        rounds = [slice(0, 1), slice(1, None)] if self.exit is not None else [slice(None)]
+        params = self.params.replace(**REFINE_ICP, icp_iterations=self.iterations, icp_merge=self.merge)
+        for r, ranks in enumerate(rounds):
+            todo = [j for j in ranked if picks[j] is None]
+            members: list[tuple[int, int]] = []  # (object j, hypothesis h) of each job
+            jobs: list[IcpJob] = []
+            for j in todo:
+                for h in ranked[j][ranks]:
+                    R, t = hyps[j][h].pose.model_to_camera()
+                    for Rs, ts in [(R, t)] + (turned_poses(R, t, *views[j].obj.axes) if self.flips else []):
+                        members.append((j, h))
+                        jobs.append(IcpJob(points[j], views[j].obj.index, *invert(Rs, ts), group=j))
+            for (j, h), o in zip(members, icp_batch(jobs, params) if jobs else []):
+                refined[j].append(self._refined(views[j], hyps[j][h], h, o))
+            for j in todo:
+                k = choose(selector, views[j], refined[j])
+                if r == len(rounds) - 1 or selector.keys(views[j], refined[j][k:k + 1])[0][1] >= self.exit:
+                    picks[j] = refined[j][k]
         return picks
+
+    def _refined(self, view: ObjectView, src: Hypothesis, h: int, o) -> Hypothesis:
+        """The hypothesis of the refinement ICP output ``o`` started from ``src`` (hypothesis ``h`` of the object)."""
+        res = np.linalg.norm(src.T_mm @ o.R.T + o.t - src.T_hat_mm, axis=1) < self.params.ransac_threshold(view.request.diameter)
+        p = src.pose
+        return Hypothesis(
+            PoseResult(o.R, o.t, float(res.mean()), int(res.sum()), o.fitness, o.rmse,
+                       iterations={**p.iterations, "refine_icp": o.iterations}, seconds=p.seconds,
+                       method=p.method + "+refine", ok=p.ok, message=p.message, inliers=res,
+                       info={**p.info, "refined_from": h}),
+            source=h, T_mm=src.T_mm, T_hat_mm=src.T_hat_mm)

@@ -30,6 +30,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from flose.registration.icp_steps import kabsch_steps, point_to_plane_steps, pose_gap2
 from flose.registration.types import ModelIndex, SolverParams, _to_numpy
 
 
@@ -85,13 +86,15 @@ def icp(T, Q, R0: np.ndarray, t0: np.ndarray, params: SolverParams = SolverParam
 class IcpJob:
     """One ICP problem of :func:`icp_batch`: target points T (N,3), the model (a :class:`ModelIndex`; jobs that
     share one index share its KD-tree queries), the initial target -> model map, and the maximum correspondence
-    distance (None: ``params.icp_max_distance``), all in the inputs' length unit."""
+    distance (None: ``params.icp_max_distance``), all in the inputs' length unit. ``group``: the problems
+    ``SolverParams.icp_merge`` compares with each other (None: never merged)."""
 
     T: object
     model: ModelIndex
     R0: np.ndarray
     t0: np.ndarray
     max_distance: float | None = None
+    group: int | None = None
 
 
 def icp_batch(jobs: list[IcpJob], params: SolverParams = SolverParams()) -> list[IcpOutput]:
@@ -102,7 +105,8 @@ def icp_batch(jobs: list[IcpJob], params: SolverParams = SolverParams()) -> list
     points of all its problems that need one, and one batched 3x3 SVD (or 6x6 solve) for every problem's
     update. The arrays hold the running problems only (a problem that stops is dropped from them), so an
     iteration costs a fixed number of numpy calls however many problems run. ``seconds`` of each output is the
-    batch time divided by the problems.
+    batch time divided by the problems. With ``params.icp_merge``, a problem that reaches the pose of another of
+    its group returns that one's result (its ``message`` says which).
     """
     t_start = time.perf_counter()
     B = len(jobs)
@@ -129,9 +133,9 @@ def icp_batch(jobs: list[IcpJob], params: SolverParams = SolverParams()) -> list
     return out
 
 
-#: model points returned per KD query when neighbours are reused (see :class:`_Batch`)
-import os as _os
-CANDIDATES = int(_os.environ.get("FLOSE_CAND", 4))
+#: model points returned per KD query when neighbours are reused (see :class:`_Batch`; 8 or 16 were slower:
+#: docs/speed.md#accurate-preset-at-1-s)
+CANDIDATES = 4
 
 
 class _Batch:
@@ -173,6 +177,9 @@ class _Batch:
                 self.models.append((j.model, self.dmax[k]))
             gid.append(keys[key])
         self.gid = np.array(gid)
+        self.grp = np.array([-1 if j.group is None else int(j.group) for j in jobs])
+        self.mu = np.stack([p.mean(0) for p in Ps])  # moments of each problem's points (icp_merge's pose gap)
+        self.M2 = np.stack([p.T @ p / len(p) for p in Ps])
         self.ids = np.arange(B)
         self.j = np.full((B, Nm), -1, dtype=np.int64)
         kc = CANDIDATES if params.icp_reuse_neighbours else 1
@@ -191,7 +198,7 @@ class _Batch:
     def _keep(self, keep: np.ndarray) -> None:
         """Drop the rows of the problems that stopped."""
         for name in ("ns", "P", "valid", "R", "t", "dmax", "floor", "gid", "ids", "j", "cand", "bound", "x0", "X", "d",
-                     "Y", "fit", "rmse", "queried"):
+                     "Y", "fit", "rmse", "queried", "grp", "mu", "M2"):
             setattr(self, name, getattr(self, name)[keep])
         self._rows()
 
@@ -274,6 +281,8 @@ class _Batch:
         seen: list[dict] = [dict() for _ in range(B0)]
         last_key = [b""] * B0
         poses: list[list] = [[] for _ in range(B0)]
+        alias: dict[int, int] = {}  # problem -> the problem whose result it returns (icp_merge)
+        grp0 = self.grp.copy()
         for k, b in enumerate(self.ids):
             n = self.ns[k]
             last_key[b] = np.where(np.isfinite(self.d[k, :n]), self.j[k, :n], -1).tobytes()
@@ -302,9 +311,9 @@ class _Batch:
                 nrm = np.empty_like(self.X)
                 for g, rows in self.rows:
                     nrm[rows] = self.models[g][0].normals[self.j[rows]]
-                dR, dt = _point_to_plane_steps(self.X, dst, nrm * w, w)
+                dR, dt = point_to_plane_steps(self.X, dst, nrm * w, w)
             else:
-                dR, dt = _kabsch_steps(self.X, dst, w)
+                dR, dt = kabsch_steps(self.X, dst, w)
             self.R = dR @ self.R
             self.t = np.einsum("bij,bj->bi", dR, self.t) + dt
             fit, rmse = self.fit, self.rmse
@@ -340,55 +349,43 @@ class _Batch:
                     self.R[k], self.t[k], self.fit[k], self.rmse[k] = Rb, tb, fb, rb
                 if stop[k]:
                     finish(k, True)
+            if params.icp_merge is not None:
+                for k in np.nonzero(self._merged(stop, res, grp0, alias, msg))[0]:
+                    stop[k] = True
+                    finish(k, False)
             if stop.any():
                 self._keep(~stop)
                 if len(self.ids) == 0:
                     break
         for k in range(len(self.ids)):  # iteration limit
             finish(k, False)
+        for b, a in alias.items():
+            while a in alias:
+                a = alias[a]
+            o = res[a]
+            res[b] = IcpOutput(o.R.copy(), o.t.copy(), o.fitness, o.rmse, res[b].iterations, o.converged, 0.0,
+                               f"{msg[b]}; returns problem {a}'s result", res[b].queried)
         return res
 
-
-def _kabsch_steps(src: np.ndarray, dst: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Batched Kabsch on the matched pairs: src, dst (B, Nm, 3), w (B, Nm, 1) 0/1 -> dR (B,3,3), dt (B,3)."""
-    n = w.sum(1)
-    cs = (w * src).sum(1) / n
-    cd = (w * dst).sum(1) / n
-    H = np.einsum("bni,bnj->bij", (src - cs[:, None]) * w, dst - cd[:, None])
-    U, _, Vt = np.linalg.svd(H)
-    s = np.sign(np.linalg.det(np.transpose(Vt, (0, 2, 1)) @ np.transpose(U, (0, 2, 1))))
-    V = np.transpose(Vt, (0, 2, 1)).copy()
-    V[:, :, 2] *= s[:, None]
-    dR = V @ np.transpose(U, (0, 2, 1))
-    return dR, cd - np.einsum("bij,bj->bi", dR, cs)
-
-
-def _point_to_plane_steps(src: np.ndarray, dst: np.ndarray, nrm: np.ndarray, w: np.ndarray):
-    """One Gauss-Newton step of point-to-plane ICP per problem: the increment (dR, dt) with ``src' = dR src + dt``
-    minimising ``sum_i w_i ((src_i - dst_i) . n_i)^2`` linearised about the centroid (6x6 normal equations with a
-    tiny damping, exact rotation from the axis-angle update). src, dst, nrm (B, Nm, 3), w (B, Nm, 1) 0/1."""
-    n = w.sum(1)
-    c = (w * src).sum(1) / n
-    p = src - c[:, None]
-    r = ((src - dst) * nrm).sum(2, keepdims=True) * w
-    J = np.concatenate([np.cross(p, nrm), nrm], axis=2) * w  # (B, Nm, 6)
-    A = np.einsum("bni,bnj->bij", J, J)
-    g = np.einsum("bni,bn->bi", J, r[..., 0])
-    tr = np.trace(A, axis1=1, axis2=2)
-    A = A + (1e-9 * np.maximum(tr, 1e-12))[:, None, None] * np.eye(6)
-    try:
-        x = -np.linalg.solve(A, g[..., None])[..., 0]
-    except np.linalg.LinAlgError:
-        x = np.stack([-np.linalg.lstsq(a, v, rcond=None)[0] for a, v in zip(A, g)])
-    wv, tau = x[:, :3], x[:, 3:]
-    ang = np.linalg.norm(wv, axis=1)
-    a = wv / np.where(ang > 1e-15, ang, 1.0)[:, None]
-    Kx = np.zeros((len(a), 3, 3))
-    Kx[:, 0, 1], Kx[:, 0, 2], Kx[:, 1, 2] = -a[:, 2], a[:, 1], -a[:, 0]
-    Kx[:, 1, 0], Kx[:, 2, 0], Kx[:, 2, 1] = a[:, 2], -a[:, 1], a[:, 0]
-    dR = np.eye(3) + np.sin(ang)[:, None, None] * Kx + (1 - np.cos(ang))[:, None, None] * (Kx @ Kx)
-    dR[ang <= 1e-15] = np.eye(3)
-    # rotate about the centroid: src' = dR (src - c) + c + tau
-    return dR, c + tau - np.einsum("bij,bj->bi", dR, c)
-
-
+    def _merged(self, stop, res, grp0, alias, msg) -> np.ndarray:
+        """Running rows (not in ``stop``) at the pose of an earlier or stopped problem of their group (``icp_merge``);
+        records their ``alias`` and ``msg``."""
+        end = np.zeros(len(self.ids), dtype=bool)
+        for g in np.unique(self.grp[~stop]):
+            if g < 0:
+                continue
+            rows = np.nonzero((self.grp == g) & ~stop)[0]  # batch order = problem order
+            done = [b for b, o in enumerate(res) if o is not None and grp0[b] == g and b not in alias]
+            ref_ids = np.array(done + [int(self.ids[q]) for q in rows])
+            R = np.stack([res[b].R for b in done] + list(self.R[rows]))
+            t = np.stack([res[b].t for b in done] + list(self.t[rows]))
+            gap2 = pose_gap2(self.R[rows][:, None], self.t[rows][:, None], R[None], t[None], self.mu[rows][:, None],
+                             self.M2[rows][:, None])
+            eligible = (np.arange(len(ref_ids)) < len(done))[None] | (ref_ids[None] < self.ids[rows][:, None])
+            near = eligible & (gap2 < ((self.params.icp_merge * self.dmax[rows]) ** 2)[:, None])
+            for i in np.nonzero(near.any(1))[0]:
+                b = int(self.ids[rows[i]])
+                alias[b] = int(ref_ids[np.nonzero(near[i])[0][0]])
+                msg[b] = f"stopped: the pose of problem {alias[b]}"
+                end[rows[i]] = True
+        return end

@@ -73,6 +73,10 @@ class SolverParams:
         icp_reuse_neighbours: re-query the KD-tree only for target points whose nearest model point may have
             changed (exact: same matches as a full query, by a triangle-inequality bound); False = a full
             query every iteration.
+        icp_merge: in a batch, a problem whose pose comes within ``icp_merge`` x the maximum correspondence
+            distance (RMS over its target points) of the pose of an earlier problem of its group (``IcpJob.group``,
+            e.g. the hypotheses of one object), or of a stopped one, stops and returns that problem's result: it
+            would follow about the same path. None: off (docs/speed.md#merging-icp-problems).
     """
 
     ransac_iterations: int = 1000
@@ -96,6 +100,7 @@ class SolverParams:
     icp_relative_rmse: float = 1e-6
     icp_workers: int = 1
     icp_reuse_neighbours: bool = True
+    icp_merge: float | None = None
 
     def __post_init__(self):
         if self.ransac_iterations < 1:
@@ -108,6 +113,8 @@ class SolverParams:
             raise ValueError(f"icp_mode must be one of {ICP_MODES}, got {self.icp_mode!r}")
         if self.inlier_threshold <= 0 or self.icp_max_distance <= 0:
             raise ValueError("inlier_threshold and icp_max_distance must be > 0")
+        if self.icp_merge is not None and not self.icp_merge > 0:
+            raise ValueError(f"icp_merge must be > 0 or None, got {self.icp_merge}")
 
     def replace(self, **changes) -> "SolverParams":
         return dataclasses.replace(self, **changes)
