@@ -24,6 +24,7 @@ import numpy as np
 
 from flose.conventions import VSD_TAUS
 from flose.eval import metrics as M
+from flose.eval import metrics_batch as MB
 from flose.eval.evaluate import evaluate_results
 from flose.geometry.rigid import axis_angle_to_R
 from flose.geometry.symmetry import parse_symmetries, symmetry_transformations
@@ -75,9 +76,9 @@ def metric_kernels(n_est: int = 1000, n_vsd: int = 200, vectors: Path = VECTORS)
         return np.array(Image.open(vectors / rel)).astype(np.float32) * np.float32(scale)
 
     t0 = time.perf_counter()
-    M.mssd_batch(Re, te, Rg, tg, pts, Rs, ts)
+    MB.mssd_batch(Re, te, Rg, tg, pts, Rs, ts)
     t1 = time.perf_counter()
-    M.mspd_batch(Re, te, Rg, tg, K, pts, Rs, ts)
+    MB.mspd_batch(Re, te, Rg, tg, K, pts, Rs, ts)
     t2 = time.perf_counter()
     d_test, d_gt, d_est = depth(c["depth_file"], c["depth_scale"]), depth(c["render_gt_file"]), depth(c["render_est_file"])
     ys, xs = np.nonzero((d_gt > 0) | (d_est > 0))

@@ -9,6 +9,7 @@ import pytest
 from flose.cli import main
 from flose.conventions import VSD_DELTA_MM, VSD_TAUS
 from flose.eval import metrics as M
+from flose.eval import metrics_batch as MB
 from flose.eval import vsd as V
 from flose.eval.evaluate import BOP_RENDER_PIXEL_OFFSET, evaluate_results
 from flose.geometry.camera import sphere_bbox
@@ -74,7 +75,7 @@ def test_batched_tight_window_renders_equal_render_depth():
     for c in vec.model_cases[::4]:
         o, K = c["obj_id"], _K(c)
         pts = ds.model(o).vertices
-        radius, hull = float(np.linalg.norm(pts, axis=1).max()), M.mssd_support_points(pts)
+        radius, hull = float(np.linalg.norm(pts, axis=1).max()), MB.mssd_support_points(pts)
         Rg, tg = _pose(c, "gt")
         poses = [(Rg, tg)] + [(axis_angle_to_R(rng.normal(size=3), rng.uniform(0, np.pi)) @ Rg,
                                tg + rng.normal(size=3) * 40) for _ in range(5)]

@@ -22,6 +22,7 @@ from flose.conventions import MSSD_CORRECT_TH, VSD_DELTA_MM, VSD_TAUS
 from flose.types import Estimate, Symmetries, Target
 from flose.errors import FloseInputError
 from flose.eval import metrics as M
+from flose.eval import metrics_batch as MB
 from flose.eval.bop19 import EstimateRecord, GTRecord, compute_scores, select_top_estimates, valid_gts
 from flose.eval.pose_errors import PoseErrors, calc_pose_errors, calc_pose_errors_batch
 from flose.geometry.symmetry import parse_symmetries, symmetries_to_json, symmetry_transformations
@@ -248,8 +249,8 @@ def test_mssd_mspd_all_cases(vec):
         Rg = np.stack([_pose(c, "gt")[0] for c in cs])
         tg = np.stack([_pose(c, "gt")[1] for c in cs])
         Rs, ts = _syms(o)
-        got_mssd = M.mssd_batch(Re, te, Rg, tg, vec.pts(o), Rs, ts)
-        got_mspd = M.mspd_batch(Re, te, Rg, tg, _K(cs[0]), vec.pts(o), Rs, ts)
+        got_mssd = MB.mssd_batch(Re, te, Rg, tg, vec.pts(o), Rs, ts)
+        got_mspd = MB.mspd_batch(Re, te, Rg, tg, _K(cs[0]), vec.pts(o), Rs, ts)
         np.testing.assert_allclose(got_mssd, [c["expected"]["mssd"] for c in cs], atol=1e-6, rtol=1e-6)
         np.testing.assert_allclose(got_mspd, [c["expected"]["mspd"] for c in cs], atol=1e-6, rtol=1e-6)
 
@@ -287,35 +288,35 @@ def test_batch_equals_scalar(obj_id):
     ref_mssd = np.array([M.mssd(Re[i], te[i], Rg, tg, pts, Rs, ts) for i in range(n)])
     ref_mspd = np.array([M.mspd(Re[i], te[i], Rg, tg, K, pts, Rs, ts) for i in range(n)])
     # Shared GT.
-    np.testing.assert_allclose(M.mssd_batch(Re, te, Rg, tg, pts, Rs, ts), ref_mssd, rtol=1e-10, atol=1e-9)
-    np.testing.assert_allclose(M.mspd_batch(Re, te, Rg, tg, K, pts, Rs, ts), ref_mspd, rtol=1e-10, atol=1e-9)
+    np.testing.assert_allclose(MB.mssd_batch(Re, te, Rg, tg, pts, Rs, ts), ref_mssd, rtol=1e-10, atol=1e-9)
+    np.testing.assert_allclose(MB.mspd_batch(Re, te, Rg, tg, K, pts, Rs, ts), ref_mspd, rtol=1e-10, atol=1e-9)
     # One GT per estimate (general path) and a few distinct GTs (grouped path).
     Rg_b = np.repeat(Rg[None], n, axis=0)
     tg_b = np.repeat(tg[None], n, axis=0)
-    np.testing.assert_allclose(M.mssd_batch(Re, te, Rg_b, tg_b, pts, Rs, ts), ref_mssd, rtol=1e-10, atol=1e-9)
+    np.testing.assert_allclose(MB.mssd_batch(Re, te, Rg_b, tg_b, pts, Rs, ts), ref_mssd, rtol=1e-10, atol=1e-9)
     tg_b2 = tg_b.copy()
     tg_b2[::2] += 5.0
     ref2 = np.array([M.mspd(Re[i], te[i], Rg, tg_b2[i], K, pts, Rs, ts) for i in range(n)])
-    np.testing.assert_allclose(M.mspd_batch(Re, te, Rg_b, tg_b2, K, pts, Rs, ts), ref2, rtol=1e-10, atol=1e-9)
+    np.testing.assert_allclose(MB.mspd_batch(Re, te, Rg_b, tg_b2, K, pts, Rs, ts), ref2, rtol=1e-10, atol=1e-9)
     # Exact symmetric estimate.
     assert ref_mssd[0] < 1e-9
     # Empty batch.
-    assert M.mssd_batch(np.zeros((0, 3, 3)), np.zeros((0, 3)), Rg, tg, pts, Rs, ts).shape == (0,)
+    assert MB.mssd_batch(np.zeros((0, 3, 3)), np.zeros((0, 3)), Rg, tg, pts, Rs, ts).shape == (0,)
 
 
 def test_mssd_support_points_exact():
     rng = np.random.default_rng(0)
     pts = rng.normal(size=(3000, 3)) * [30, 20, 10]
-    hull = M.mssd_support_points(pts)
+    hull = MB.mssd_support_points(pts)
     assert len(hull) < len(pts)
     Rs, ts = np.eye(3)[None], np.zeros((1, 3))
     Re, te = _random_estimates(np.eye(3), np.array([0, 0, 500.0]), 20, rng)
-    a = M.mssd_batch(Re, te, np.eye(3), [0, 0, 500.0], pts, Rs, ts)
+    a = MB.mssd_batch(Re, te, np.eye(3), [0, 0, 500.0], pts, Rs, ts)
     b = [M.mssd(Re[i], te[i], np.eye(3), [0, 0, 500.0], pts, Rs, ts) for i in range(20)]
     np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-10)
     # Flat point set: falls back to all points.
     flat = np.c_[rng.normal(size=(50, 2)), np.zeros(50)]
-    assert len(M.mssd_support_points(flat)) == 50
+    assert len(MB.mssd_support_points(flat)) == 50
 
 
 # ----------------------------------------------------------------------------------------------

@@ -29,7 +29,7 @@ from flose.io.bop import BopDataset
 from flose.io.results import read_results_csv
 from flose.io.files import read_depth
 from flose.types import Estimate
-from flose.eval import bop19, metrics
+from flose.eval import bop19, metrics, metrics_batch
 from flose.eval import vsd as vsd_mod
 from flose.eval.pose_errors import PoseErrors, calc_pose_errors_batch
 from flose.errors import FloseInputError
@@ -62,7 +62,7 @@ class _ImageEvaluator:
             m = self.ds.model(o)
             Rs, ts = symmetry_transformations(self.ds.models_info[o].symmetries)
             pts = m.vertices
-            self.objs[o] = dict(pts=pts, Rs=Rs, ts=ts, support=metrics.mssd_support_points(pts),
+            self.objs[o] = dict(pts=pts, Rs=Rs, ts=ts, support=metrics_batch.mssd_support_points(pts),
                                 radius=float(np.linalg.norm(pts, axis=1).max()),
                                 diameter=self.ds.models_info[o].diameter)
             if self.vsd and not self.renderer.has(o):

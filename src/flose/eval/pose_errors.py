@@ -13,7 +13,7 @@ from flose.conventions import (
     VSD_DELTA_MM,
     VSD_TAUS,
 )
-from flose.eval import metrics
+from flose.eval import metrics, metrics_batch
 
 __all__ = ["PoseErrors", "calc_pose_errors", "calc_pose_errors_batch"]
 
@@ -62,7 +62,7 @@ def calc_pose_errors_batch(
 
     pts (V, 3) mm, Rs/ts from :func:`flose.geometry.symmetry.symmetry_transformations`, K (3, 3), diameter mm. VSD
     needs ``depth_test`` (H, W) mm and ``render_depth`` (see :func:`flose.eval.metrics.vsd`); without them ``vsd`` is
-    None. support_pts: :func:`flose.eval.metrics.mssd_support_points` of pts, when the caller has them. The GT:
+    None. support_pts: :func:`flose.eval.metrics_batch.mssd_support_points` of pts, when the caller has them. The GT:
     R_gt (3, 3), t_gt (3,). Returns B :class:`PoseErrors`."""
     Re = np.asarray(R_est, dtype=np.float64).reshape(-1, 3, 3)
     te = np.asarray(t_est, dtype=np.float64).reshape(-1, 3)
@@ -70,13 +70,13 @@ def calc_pose_errors_batch(
     tg = np.asarray(t_gt, dtype=np.float64).reshape(3)
     B = len(Re)
     if support_pts is None:
-        support_pts = metrics.mssd_support_points(pts)
+        support_pts = metrics_batch.mssd_support_points(pts)
 
     over = np.array([metrics.spheres_overlap(diameter, te[b], tg) for b in range(B)], dtype=bool)
     mssd = np.full(B, np.inf)
     if over.any():
-        mssd[over] = metrics.mssd_batch(Re[over], te[over], Rg, tg, pts, Rs, ts, support_pts=support_pts)
-    mspd = metrics.mspd_batch(Re, te, Rg, tg, K, pts, Rs, ts)
+        mssd[over] = metrics_batch.mssd_batch(Re[over], te[over], Rg, tg, pts, Rs, ts, support_pts=support_pts)
+    mspd = metrics_batch.mspd_batch(Re, te, Rg, tg, K, pts, Rs, ts)
 
     out = []
     for b in range(B):

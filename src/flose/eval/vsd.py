@@ -171,7 +171,7 @@ def render_windows(K, Rs, ts, hull_pts: np.ndarray, radius: float, width: int, h
     where the object is outside the image.
 
     hull_pts: (V', 3) mm, points whose convex hull contains the model (its vertices, or their hull's vertices:
-    :func:`flose.eval.metrics.mssd_support_points`); radius: the largest vertex norm (mm). A hit point lies in that
+    :func:`flose.eval.metrics_batch.mssd_support_points`); radius: the largest vertex norm (mm). A hit point lies in that
     hull, so its projection lies in the hull of the projected points: the window is their bounding box (plus
     ``margin`` px), intersected with the projected bounding sphere's window
     (:func:`flose.geometry.camera.sphere_bbox`, used alone for a pose with a point not in front of the camera).
