@@ -45,6 +45,16 @@ class TrainConfig:
     # preset: 0.45, because its correspondence term keeps improving for its 2400 steps;
     # docs/training.md#correspondence-term-in-phase-1)
     encoder_budget_share: float = 0.45
+    # flow phase, the law of the training times t (flose.flow.cfm.sample_time: "u_shaped" with a = 4, the RPF
+    # default; "logit_normal" with mean 0 and std 1; "uniform"); the validation draws keep "u_shaped", so held-out
+    # losses compare across laws. Screened: docs/training.md#levers-for-the-flow-alone-screened-at-1000-steps
+    time_dist: str = "u_shaped"
+    # flow phase, a rotation curriculum: the conditioning cloud T of a training sample is turned about its centroid
+    # by the share w of the geodesic from the identity to R_gt^T (w = 1: T in the model's orientation), w falling
+    # linearly from 1 at step 0 to 0 at ``rot_curriculum * steps_flow``; 0 = off. T^r (the flow's data) and the
+    # validation samples are never turned (flose.training.data.curriculum_weight, flose.samples.turn_target).
+    # Screened: docs/training.md#levers-for-the-flow-alone-screened-at-1000-steps
+    rot_curriculum: float = 0.0
 
 
 @dataclass(frozen=True)

@@ -274,3 +274,25 @@ def make_sample(qs: QuerySet, tc: TargetCloud, n_points: int, rng: np.random.Gen
         s.y_q = (d_q <= eps).astype(np.float32)
         s.y_t = (d_t <= eps).astype(np.float32)
     return s
+
+
+def partial_turn(R_gt: np.ndarray, w: float) -> np.ndarray:
+    """(3, 3) rotation ``exp(w log(R_gt^T))``: the share ``w`` in [0, 1] of the geodesic from the identity
+    (``w = 0``) to ``R_gt^T`` (``w = 1``), which turns camera-frame directions into the model frame's.
+    ``R_gt`` (3, 3): the GT rotation, model -> camera."""
+    from scipy.spatial.transform import Rotation
+
+    rv = Rotation.from_matrix(np.asarray(R_gt, dtype=np.float64).T).as_rotvec()
+    return Rotation.from_rotvec(float(w) * rv).as_matrix()
+
+
+def turn_target(s: PointSample, R: np.ndarray) -> None:
+    """Turn a training sample's target cloud ``T`` (and its normals) in place by ``R`` (3, 3) about T's centroid,
+    the origin of the normalised target frame. With ``R = partial_turn(R_gt, 1)`` T becomes ``T^r`` minus its
+    centroid (exactly, whatever the augmentation: both come from the same points). ``T^r``, the labels, pixels
+    and features are not changed, and ``s.norm.target_to_mm`` no longer maps T back to the camera: a training
+    curriculum only (``TrainConfig.rot_curriculum``), never for inference."""
+    R = np.asarray(R, dtype=np.float64)
+    c = s.t.mean(0, dtype=np.float64)
+    s.t = ((s.t - c) @ R.T + c).astype(np.float32)
+    s.t_nrm = (s.t_nrm @ R.T).astype(np.float32)

@@ -11,6 +11,7 @@ from flose.cli.app import APPEARANCE_HELP, QUIET, app, check_device, check_out_f
 from flose.checkpoint import export_checkpoint
 from flose.config import FloseConfig
 from flose.errors import FloseInputError
+from flose.flow.cfm import TIME_DISTS
 from flose.io.bop import BopDataset
 from flose.training import train as run_train
 
@@ -85,6 +86,11 @@ def train(
     workers: int = typer.Option(0, "--workers", help="DataLoader worker processes (per rank) that build the training "
                                 "samples; 0 = in the training process (the same results with any number)"),
     grad_checkpoint: Optional[bool] = typer.Option(None, "--grad-checkpoint/--no-grad-checkpoint", help="recompute the flow model's activations in the backward pass (less memory)"),
+    time_dist: Optional[str] = typer.Option(None, "--time-dist", help="flow phase: law of the training times t, "
+                                            f"{' | '.join(TIME_DISTS)} (default: the preset's, u_shaped)"),
+    rot_curriculum: Optional[float] = typer.Option(None, "--rot-curriculum", help="flow phase: share of the flow steps "
+                                                   "over which the target cloud is turned from the model's orientation "
+                                                   "back to the observed one (0 = off, the default)"),
 ):
     """Train the overlap encoder (phase 1) and the flow model (phase 2); one loop for CPU, GPU and torchrun DDP."""
     from dataclasses import replace
@@ -101,6 +107,16 @@ def train(
                       ("micro_batch", micro_batch), ("seed", seed), ("amp", amp)):
         if val is not None:
             tr = replace(tr, **{name: val})
+    if time_dist is not None:
+        if time_dist not in TIME_DISTS:
+            raise FloseInputError(None, f"unknown --time-dist {time_dist!r}", f"use one of {', '.join(TIME_DISTS)}",
+                                  field="--time-dist")
+        tr = replace(tr, time_dist=time_dist)
+    if rot_curriculum is not None:
+        if not 0.0 <= rot_curriculum <= 1.0:
+            raise FloseInputError(None, f"--rot-curriculum {rot_curriculum} is outside [0, 1]",
+                                  "pass the share of the flow steps, e.g. 0.5, or 0 for off", field="--rot-curriculum")
+        tr = replace(tr, rot_curriculum=rot_curriculum)
     kw = {"train": tr}
     if points is not None:
         if points < 16:

@@ -28,6 +28,7 @@ import torch
 from torch import Tensor
 
 __all__ = [
+    "TIME_DISTS",
     "sample_time",
     "noise_like",
     "interpolate",
@@ -42,6 +43,9 @@ __all__ = [
 ]
 
 ModelFn = Callable[[Tensor, Tensor], Tensor]
+
+#: the training-time laws :func:`sample_time` draws from
+TIME_DISTS = ("u_shaped", "uniform", "logit_normal")
 
 
 # --------------------------------------------------------------------------------------------------

@@ -44,7 +44,7 @@ from flose.features.appearance.target import target_features_batch
 from flose.flow.cfm import sample_time
 from flose.io.bop import BopDataset
 from flose.model import collate
-from flose.samples import Augment, QuerySet, check_units, lift_target, make_sample
+from flose.samples import Augment, QuerySet, check_units, lift_target, make_sample, partial_turn, turn_target
 
 #: images per shard file (a cache setting: part of the key)
 IMAGES_PER_SHARD = 32
@@ -239,8 +239,13 @@ class TrainData:
         x, tc = self.instance(k)
         s = make_sample(self.query[x["obj_id"]], tc, self.cfg.n_points, rng, x["R"], x["t"],
                         None if val else self.augment, self.cfg.eps_frac)
-        s.meta["flow_t"] = float(_u_shaped(rng))
+        tr = self.cfg.train
+        # validation keeps the u-shaped law: held-out losses of runs trained with other laws stay comparable
+        s.meta["flow_t"] = flow_time(rng, "u_shaped" if val else tr.time_dist)
         s.meta["noise"] = rng.standard_normal((2 * self.cfg.n_points, 3)).astype(np.float32)
+        w = 0.0 if val else curriculum_weight(phase, step, tr.steps_flow, tr.rot_curriculum)
+        if w > 0.0:
+            turn_target(s, partial_turn(x["R"], w))
         return s
 
     def batch(self, phase: str, step: int, indices: range, device, val: bool = False) -> dict:
@@ -261,7 +266,19 @@ def collate_batch(samples: list, feat_dim: int, device="cpu") -> dict:
     return b
 
 
-def _u_shaped(rng: np.random.Generator, a: float = 4.0, lo: float = 0.01) -> float:
-    """One draw of the u-shaped time density (the same law as ``flose.flow.cfm.sample_time``), clamped to [lo, 1]."""
+def flow_time(rng: np.random.Generator, kind: str = "u_shaped", a: float = 4.0, lo: float = 0.01) -> float:
+    """One training time t in [lo, 1] from ``kind`` (:data:`flose.flow.cfm.TIME_DISTS`; u_shaped with ``a``,
+    logit_normal with mean 0 and std 1), drawn by ``flose.flow.cfm.sample_time`` from a generator seeded by
+    ``rng`` (one draw of ``rng`` whatever the law, so the rest of the sample does not depend on it)."""
     g = torch.Generator().manual_seed(int(rng.integers(2**62)))
-    return float(sample_time(1, g, kind="u_shaped", clamp=(lo, 1.0), a=a)[0])
+    return float(sample_time(1, g, kind=kind, clamp=(lo, 1.0), a=a)[0])
+
+
+def curriculum_weight(phase: str, step: int, total: int, ramp: float) -> float:
+    """Share w in [0, 1] of the rotation curriculum's turn toward the model frame at optimiser ``step`` of a
+    phase of ``total`` steps (``TrainConfig.rot_curriculum`` = ``ramp``): 1 at step 0, falling linearly to 0 at
+    step ``ramp * total`` and 0 after; always 0 outside the flow phase or with ``ramp`` <= 0. A function of
+    (phase, step) alone, so resumed and DDP runs see the samples of an uninterrupted one."""
+    if phase != "flow" or ramp <= 0.0 or total <= 0:
+        return 0.0
+    return max(0.0, 1.0 - step / (ramp * total))
