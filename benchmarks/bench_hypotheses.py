@@ -183,7 +183,10 @@ def main():
                     + ("_per-hypothesis" if base.draws != "shared" else "")
                     + ("" if a.proposals == "flow" else "_" + a.proposals.replace(",", "_")))
     stem.with_suffix(".json").write_text(json.dumps(report, indent=2))
-    plot(report, stem.with_suffix(".png"))
+    try:
+        plot(report, stem.with_suffix(".png"))
+    except ImportError as e:  # matplotlib is optional: the JSON is the result
+        print(f"no plot: {e}")
 
 
 if __name__ == "__main__":

@@ -89,7 +89,7 @@ def main():
     torch.set_num_threads(1)
     model, cfg = load_checkpoint(a.run)
     data = TrainData(cfg, a.dataset, a.split, a.run, progress=False)
-    if not data.val_idx:
+    if not len(data.val_idx):
         raise SystemExit(f"{a.dataset}/{a.split} has no held-out images (val_fraction {cfg.train.val_fraction} of the "
                          "images, picked by a hash of scene/image ids): pass a larger split")
     steps = [int(k) for k in a.steps.split(",")]
