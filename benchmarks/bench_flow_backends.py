@@ -5,7 +5,8 @@ layers; CPU seconds per forward, interleaved rounds, and each variant's largest 
     python -m benchmarks.bench_flow_backends [--rounds 3] [--repeats 10] [--no-compile]
 
 One thread. Compiling takes minutes (its wall time is printed). int8 uses ``torch.ao.quantization.quantize_dynamic``
-(deprecated in torch; measured, not used by flose: docs/speed.md#levers-that-did-not-pay).
+(deprecated in torch; measured, not used by flose: docs/speed.md#levers-that-did-not-pay). Results:
+benchmarks/results/flow_backends.json.
 """
 
 from __future__ import annotations
