@@ -80,7 +80,7 @@ def kabsch(src: np.ndarray, dst: np.ndarray, weights: np.ndarray | None = None) 
 
     The solvers' hot loops use batched forms of the same algorithm in their own array library:
     :func:`flose.registration.ransac.kabsch_batched` (torch, on the solver's device, thousands of minimal sets at
-    once) and ``flose.registration.icp._kabsch_steps`` (numpy, masked weights of every ICP problem at once); they
+    once) and ``flose.registration.icp_steps.kabsch_steps`` (numpy, masked weights of every ICP problem at once); they
     are kept apart because folding them into this function would change the solvers' floating-point results.
     """
     w = np.ones(len(src)) if weights is None else np.asarray(weights, dtype=np.float64)

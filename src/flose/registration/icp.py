@@ -178,8 +178,10 @@ class _Batch:
             gid.append(keys[key])
         self.gid = np.array(gid)
         self.grp = np.array([-1 if j.group is None else int(j.group) for j in jobs])
-        self.mu = np.stack([p.mean(0) for p in Ps])  # moments of each problem's points (icp_merge's pose gap)
-        self.M2 = np.stack([p.T @ p / len(p) for p in Ps])
+        # moments of each problem's points, for icp_merge's pose gap (zeros when it is off)
+        merge = params.icp_merge is not None
+        self.mu = np.stack([p.mean(0) if merge else np.zeros(3) for p in Ps])
+        self.M2 = np.stack([p.T @ p / len(p) if merge else np.zeros((3, 3)) for p in Ps])
         self.ids = np.arange(B)
         self.j = np.full((B, Nm), -1, dtype=np.int64)
         kc = CANDIDATES if params.icp_reuse_neighbours else 1
