@@ -20,13 +20,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from benchmarks.common import make_estimator
 from flose.eval.evaluate import evaluate_results
 from flose.inference.config import InferenceConfig
-from flose.inference.estimator import PoseEstimator
 from flose.inference.dataset import predict_dataset
 from flose.io.bop import BopDataset
 from flose.io.files import write_json
-from tests.helpers.oracles import NullProposer
 
 THRESHOLDS = (0.3, 0.4, 0.5, 0.6, 0.7)
 
@@ -89,7 +88,7 @@ def main() -> None:
     results = {"threads": a.threads, "datasets": [str(d) for d in a.dataset], "settings": []}
     runs = [(f"{n}+{kind}" if kind != "flow" else n, cfg, kind) for n, cfg in settings for kind in a.proposals.split(",")]
     for name, cfg, kind in runs:
-        est = PoseEstimator(a.checkpoint, cfg, proposer=NullProposer(cfg.seed) if kind == "null" else None)
+        est = make_estimator(a.checkpoint, cfg, proposals=kind)
         row = {"name": name, "proposals": kind, "config": cfg.to_dict(), "datasets": {}}
         for d in a.dataset:
             out_csv = a.out.parent / f"{a.out.stem}_{name.replace('=', '').replace(',', '_').replace('+', '_')}_{d.name}.csv"

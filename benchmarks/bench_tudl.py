@@ -178,7 +178,7 @@ def run_flose(a, pairs, rng) -> list[dict]:
                            refine=a.refine)
     # --models: the meshes the checkpoint was trained on (benchmarks.tudl_meshes); the estimator then refuses a mesh
     # it does not know. Without it, every pair gets its own Poisson mesh and the checkpoint sees an unseen object.
-    est = make_estimator(a.checkpoint, cfg, proposals="oracle" if a.oracle else "flow", gt={},
+    est = make_estimator(a.checkpoint, cfg, proposals="oracle" if a.oracle else a.proposals, gt={},
                          allow_unseen=a.models is None)
     meshes = {}
     if a.models is not None:
@@ -227,6 +227,8 @@ def main():
     ap.add_argument("--refine", type=int, default=0, help="refinement (see the module docstring: it hurts on these simulated views)")
     ap.add_argument("--oracle", action="store_true", help="--method flose: the flow replaced by the ground truth "
                     "(30 %% outliers): checks the harness (views, frames, errors) independently of the model")
+    ap.add_argument("--proposals", default="flow", help="--method flose: flow | null | mixed (every other hypothesis "
+                    "a random turn of T: benchmarks.common.PROPOSALS)")
     a = ap.parse_args()
     pairs = sorted(p for p in a.root.glob("*/*") if (p / "scan_points.ply").is_file())[: a.pairs or None]
     if not pairs:

@@ -19,18 +19,19 @@ from flose.eval.evaluate import evaluate_results
 from flose.eval.metrics import mssd
 from flose.geometry.symmetry import symmetry_transformations
 from flose.inference.config import InferenceConfig
-from flose.inference.estimator import PoseEstimator
 from flose.inference.dataset import image_requests
+from flose.inference.estimator import PoseEstimator
 from flose.inference.selection import Hypothesis, ObjectView
 from flose.io.bop import BopDataset
 from flose.io.results import write_results_csv
 from flose.types import Estimate
-from tests.helpers.oracles import NullProposer, OracleProposer
+from tests.helpers.oracles import MixedProposer, NullProposer, OracleProposer
 
 #: Where T_hat comes from in a benchmark run (``--proposals``): the flow model, a null proposal (T turned at
 #: random about its centroid: what the rest of the pipeline makes of proposals that know only the position), or
-#: the ground truth with outliers (what the rest of the pipeline allows).
-PROPOSALS = ("flow", "null", "oracle")
+#: the ground truth with outliers (what the rest of the pipeline allows), or "mixed": the flow with every other
+#: hypothesis a null one (whether random starts add coverage the flow lacks).
+PROPOSALS = ("flow", "null", "mixed", "oracle")
 #: Fraction of the oracle's rows moved to random places.
 ORACLE_OUTLIERS = 0.3
 #: The real test sets under ``--real`` (each skipped with a message when absent).
@@ -71,8 +72,11 @@ def make_proposer(kind: str, gt: dict | None = None, seed: int = 0, outliers: fl
 def make_estimator(checkpoint, config: InferenceConfig, *, proposals: str = "flow", gt: dict | None = None,
                    allow_unseen: bool = False, outliers: float = ORACLE_OUTLIERS) -> PoseEstimator:
     """A :class:`PoseEstimator` with its proposer chosen by ``proposals`` (see :data:`PROPOSALS`)."""
-    return PoseEstimator(checkpoint, config, allow_unseen=allow_unseen,
-                         proposer=make_proposer(proposals, gt, config.seed, outliers))
+    est = PoseEstimator(checkpoint, config, allow_unseen=allow_unseen,
+                        proposer=None if proposals == "mixed" else make_proposer(proposals, gt, config.seed, outliers))
+    if proposals == "mixed":  # every other hypothesis a random turn of T instead of the flow's
+        est.proposer = MixedProposer(est.proposer, config.seed)
+    return est
 
 
 def synthetic_split(out: Path, dataset: Path | None = None) -> Path:

@@ -48,6 +48,22 @@ class NullProposer:
         return np.stack(out).astype(np.float32)
 
 
+class MixedProposer:
+    """The flow's T_hat for most hypotheses, a :class:`NullProposer` turn of T for every ``every``-th one (k % every ==
+    every - 1, k the sample's index in the batch, hypotheses of one object consecutive): whether random starts add
+    coverage the flow lacks, at the same H (the flow still samples every hypothesis; the cost is not the point)."""
+
+    def __init__(self, flow, seed: int = 0, every: int = 2):
+        self.flow, self.null, self.every = flow, NullProposer(seed), int(every)
+
+    def __call__(self, batch, cond, samples, requests) -> np.ndarray:
+        x = self.flow(batch, cond, samples, requests)
+        nul = self.null(batch, cond, samples, requests)
+        pick = (np.arange(len(samples)) % self.every) == self.every - 1
+        x[pick] = nul[pick]
+        return x
+
+
 class Transformed:
     """Wraps a proposer and applies ``fn(x (N,3) in mm of the model frame, sample, request, k) -> (N,3) mm`` to every
     k-th sample's T_hat (e.g. turning it about a model axis)."""

@@ -241,6 +241,24 @@ def test_user_models_dir_lmo(tmp_path):
     assert sum(int(m.sum()) for m in fr.masks_visib.values()) > 100
 
 
+def test_builtin_selection_writes_the_hard_objects(tmp_path):
+    out = tmp_path / "all"
+    generate_dataset(out, builtin="all", scenes=1, images_per_scene=1, seed=4, splits=("test",),
+                     config=small_config(objects_per_image=(6, 8)), progress=False)
+    ds = BopDataset(out)
+    assert ds.obj_ids() == list(range(1, 9))  # the default 1-7 plus the label_can, 8
+    assert json.loads((out / "synth_config.json").read_text())["models"] == "builtin:1,2,3,4,5,6,7,8"
+    assert {g.obj_id for g in ds.frame("test", 0, 0).gts} <= set(range(1, 9))
+    two = tmp_path / "two"
+    generate_dataset(two, builtin="5,8", scenes=1, images_per_scene=1, splits=("test",), config=small_config(),
+                     progress=False)
+    assert BopDataset(two).obj_ids() == [5, 8]
+    with pytest.raises(FloseInputError, match="catalogue"):
+        generate_dataset(tmp_path / "bad", builtin="9", scenes=1, images_per_scene=1, progress=False)
+    with pytest.raises(FloseInputError, match="one of them"):
+        generate_dataset(tmp_path / "bad2", models_dir=out / "models", builtin="all", progress=False)
+
+
 def test_user_models_without_info_and_in_metres(tmp_path):
     good = tmp_path / "good"
     good.mkdir()

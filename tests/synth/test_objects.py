@@ -24,7 +24,7 @@ from flose.synth.objects import BUILTIN_NAMES, builtin_objects
 
 o3d = pytest.importorskip("open3d")
 
-OBJS = builtin_objects()
+OBJS = builtin_objects("all")  # the whole catalogue, the hard objects included
 BY_NAME = {BUILTIN_NAMES[m.obj_id]: (m, s) for m, s in OBJS}
 IDS = [BUILTIN_NAMES[m.obj_id] for m, _ in OBJS]
 
@@ -135,8 +135,18 @@ def test_set_covers_the_cases():
     cont = [m.obj_id for m, s in OBJS if len(s.continuous)]
     assert disc == [BY_NAME["box"][0].obj_id]
     assert cont == [BY_NAME["bowl"][0].obj_id]
-    for name in ("drill", "can", "mug", "bracket", "bunny"):
+    for name in ("drill", "can", "mug", "bracket", "bunny", "label_can"):
         assert not BY_NAME[name][1].is_symmetric
+
+
+def test_default_set_and_selection():
+    assert [m.obj_id for m, _ in builtin_objects()] == list(objmod.DEFAULT_IDS) == [1, 2, 3, 4, 5, 6, 7]
+    assert set(objmod.HARD_IDS) == set(BUILTIN_NAMES) - set(objmod.DEFAULT_IDS)
+    assert [m.obj_id for m, _ in builtin_objects("8,1")] == [1, 8]
+    assert [m.obj_id for m, _ in builtin_objects([5, 8, 5])] == [5, 8]
+    for bad in ("9", "one", "", [0]):
+        with pytest.raises(ValueError, match="catalogue|ids like"):
+            builtin_objects(bad)
 
 
 @pytest.mark.parametrize("name", IDS)
@@ -278,6 +288,23 @@ def test_can_shape_is_symmetric_but_texture_is_not():
         assert (diff > 60).mean() > 0.3, (ang, (diff > 60).mean())  # ... the colours do not
 
 
+def test_label_can_is_symmetric_but_for_its_label():
+    """The hard case: a rotation about the axis maps the shape onto itself and changes the colours only where the
+    label goes (an 80 deg sector of the side), unlike the can, whose hue-wheel label covers the whole side."""
+    m, s = BY_NAME["label_can"]
+    assert not s.is_symmetric
+    V, C = m.vertices, m.vertex_colors.astype(np.float64)
+    phi = np.degrees(np.arctan2(V[:, 1], V[:, 0])) % 360
+    body = np.abs(C - np.array([226.0, 224.0, 216.0])).max(1) < 1
+    side = np.hypot(V[:, 0], V[:, 1]) > 35.0 - 1e-6
+    assert body[side & (phi > 85) & (phi < 355)].all()  # off the label the side is plain
+    assert not body[side & (phi < 80) & (np.abs(V[:, 2]) < 30)].any()
+    for ang in (np.pi, 0.8, 2.3):
+        dmax, _agree, diff = symmetry_check(m, rot4([0, 0, 1], ang))
+        assert dmax < SHAPE_TOL_MM
+        assert 0.05 < (diff > 60).mean() < 0.3, (ang, (diff > 60).mean())
+
+
 @pytest.mark.parametrize("name", IDS)
 def test_no_undeclared_symmetry_among_axis_rotations(name):
     """A 90/180/270 deg rotation about x, y or z maps shape AND colours onto themselves iff declared."""
@@ -410,7 +437,7 @@ def test_deterministic_built_once_and_cache_safe():
     py_state = random.getstate()
     objmod._cached.cache_clear()
     a = builtin_objects()
-    assert objmod._cached.cache_info().misses == 1
+    assert objmod._cached.cache_info().misses == len(a)
     assert np.array_equal(np.random.get_state()[1], np_state) and random.getstate() == py_state
     # Callers get copies: vandalising them changes nothing for the next caller.
     a[0][0].vertices[:] = 0.0
@@ -418,7 +445,7 @@ def test_deterministic_built_once_and_cache_safe():
     a[2][1].discrete[:] = 0.0
     b = builtin_objects()
     # built once: the second call is served from the cache (a copy of it)
-    assert objmod._cached.cache_info().misses == 1 and objmod._cached.cache_info().hits >= 1
+    assert objmod._cached.cache_info().misses == len(a) and objmod._cached.cache_info().hits >= len(a)
     for (m1, s1), (m2, s2) in zip(OBJS, b):
         assert np.array_equal(m1.vertices, m2.vertices)
         assert np.array_equal(m1.faces, m2.faces)

@@ -24,6 +24,8 @@ from flose.viz import caption, overlay_poses, side_by_side
 def synth(
     out: Path = typer.Option(..., "--out", help="output dataset folder"),
     models: Optional[Path] = typer.Option(None, "--models", help="BOP models folder (obj_*.ply in mm); default: built-in objects"),
+    builtin: Optional[str] = typer.Option(None, "--builtin", help="built-in objects without --models: default (ids "
+                                          "1-7), all (adds the hard label_can, id 8) or ids like 1,5,8"),
     scenes: int = typer.Option(2, "--scenes", help="scenes per split"),
     images_per_scene: int = typer.Option(5, "--images-per-scene"),
     seed: int = typer.Option(0, "--seed"),
@@ -49,7 +51,7 @@ def synth(
     cfg = SynthConfig(width=width, height=height)
     stats = generate_dataset(out, models_dir=models, scenes=scenes, images_per_scene=images_per_scene, seed=seed,
                              splits=tuple(s for s in splits.split(",") if s), config=cfg, overwrite=overwrite,
-                             resume=resume, progress=not QUIET["on"])
+                             resume=resume, progress=not QUIET["on"], builtin=builtin)
     c = console()
     for split, s in stats.get("splits", {}).items():
         c.print(f"{split}: {s['images']} images in {s['seconds']:.1f} s ({s['images_per_second']:.2f} images/s)")

@@ -17,6 +17,7 @@ import dataclasses
 import re
 import time
 import zlib
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -30,7 +31,7 @@ from flose.io.files import atomic_write_bytes, read_json, write_json
 from flose.io.mesh import load_mesh, save_ply
 from flose.synth.compose import ImageMaker
 from flose.synth.config import SynthConfig
-from flose.synth.objects import builtin_objects
+from flose.synth.objects import DEFAULT_IDS, builtin_objects, resolve_builtin_ids
 from flose.synth.scene import Asset, make_scene
 from flose.synth.writer import (Writer, bop19_targets, check_resumable, finished_scene, prepare_output, write_camera,
                                 write_image, write_scene_annotations, write_synth_config)
@@ -51,10 +52,11 @@ def _split_key(split: str) -> int:
     return zlib.crc32(split.encode("utf-8"))
 
 
-def _builtin_models(out_models: Path) -> dict[int, ObjectModel]:
-    """Write the built-in objects and their models_info.json to ``out_models``; return the models as read back."""
+def _builtin_models(out_models: Path, ids: tuple[int, ...]) -> dict[int, ObjectModel]:
+    """Write the built-in objects ``ids`` and their models_info.json to ``out_models``; return the models as read
+    back."""
     info = {}
-    for model, sym in builtin_objects():
+    for model, sym in builtin_objects(ids):
         oid = int(model.obj_id)
         save_ply(model, out_models / f"obj_{oid:06d}.ply")
         info[str(oid)] = model_info_to_json(compute_model_info(model, sym))
@@ -118,11 +120,14 @@ def generate_dataset(
     progress: bool = True,
     overwrite: bool = False,
     resume: bool = False,
+    builtin: Sequence[int] | str | None = None,
 ) -> dict:
     """Write a synthetic BOP dataset to ``out_dir`` and return timing statistics.
 
     models_dir: a BOP models folder (obj_XXXXXX.ply, optional models_info.json) whose objects are
         used (copied to ``out_dir/models``); None writes the built-in procedural objects.
+    builtin: which built-in objects when ``models_dir`` is None (``flose.synth.objects.resolve_builtin_ids``):
+        None = the default set 1-7, ``"all"`` adds the hard objects (:data:`~flose.synth.objects.HARD_IDS`).
     scenes: scenes per split; images_per_scene: views of each scene.
     seed: overrides ``config.seed`` when given. Same seed and config => identical files.
     splits: split folders to write; ``train*`` splits store JPEG RGB, the others PNG.
@@ -145,18 +150,28 @@ def generate_dataset(
         cfg.seed = int(seed)
     cfg.validate()
     splits = _check_request(scenes, images_per_scene, splits)
+    if models_dir is not None and builtin is not None:
+        raise FloseInputError(Path(models_dir), "both a models folder and a built-in object selection given",
+                              "pass one of them (--models or --builtin)")
+    try:
+        ids = resolve_builtin_ids(builtin)
+    except ValueError as e:
+        raise FloseInputError(None, str(e), "pass --builtin default, all or catalogue ids like 1,5,8",
+                              field="--builtin") from None
+    # "builtin" keeps the default set's record (and resumability) unchanged
+    source = "builtin" if ids == DEFAULT_IDS else "builtin:" + ",".join(map(str, ids))
     scenes, images_per_scene = int(scenes), int(images_per_scene)
     out = Path(out_dir)
     if resume and overwrite:
         raise FloseInputError(out, "resume and overwrite both given", "pass one of them")
     if resume:
-        check_resumable(out, cfg, "builtin" if models_dir is None else str(models_dir), scenes, images_per_scene, splits)
+        check_resumable(out, cfg, source if models_dir is None else str(models_dir), scenes, images_per_scene, splits)
     prepare_output(out, splits, overwrite, resume)
     t_start = time.perf_counter()
     out_models = out / "models"
-    models = _builtin_models(out_models) if models_dir is None else _user_models(Path(models_dir), out_models)
+    models = _builtin_models(out_models, ids) if models_dir is None else _user_models(Path(models_dir), out_models)
     write_camera(out, cfg)
-    write_synth_config(out, cfg, "builtin" if models_dir is None else str(models_dir), scenes, images_per_scene,
+    write_synth_config(out, cfg, source if models_dir is None else str(models_dir), scenes, images_per_scene,
                        splits)
     renderer = Renderer(models)
     assets = [Asset.of(oid, oid, m) for oid, m in sorted(models.items())]

@@ -17,7 +17,14 @@ id name        what it covers
                handle, so with the handle hidden the pose is ambiguous; not symmetric
 6  bracket     texture-less L-bracket with unequal arms and off-centre holes; asymmetric shape
 7  bunny       smooth organic blob (ears, nose, tail) with soft colour patches and spots
+8  label_can   hard case, opt-in: a plain off-white cylinder whose ONLY asymmetry is a printed
+               label over 80 deg of its side (red, white text bars, a black block), so from
+               most views the rotation about its axis is ambiguous; NO symmetry annotated
 == =========== ============================================================================
+
+:data:`DEFAULT_IDS` (1-7) are what ``flose synth`` writes unless told otherwise and what the packaged
+checkpoint was trained on; :data:`HARD_IDS` are catalogue objects of the kinds an independent dataset found
+hardest (the label-only cylinder; the handle-only mug is id 5), written with ``flose synth --builtin all``.
 
 Every mesh is closed (the mug is two closed shells: body and handle, whose ends are buried in
 the body wall), has per-vertex RGB colours (uint8) and unit vertex normals (area-weighted face
@@ -30,6 +37,7 @@ from __future__ import annotations
 
 import functools
 import math
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -38,7 +46,7 @@ from flose.synth.meshgen import arc, finish, icosphere, in_box, orient_outward, 
 from flose.synth.textures import hsv_to_rgb
 from flose.types import ObjectModel, Symmetries
 
-__all__ = ["BUILTIN_NAMES", "builtin_objects"]
+__all__ = ["BUILTIN_NAMES", "DEFAULT_IDS", "HARD_IDS", "builtin_objects", "resolve_builtin_ids"]
 
 #: Target edge length of the procedural meshes, mm.
 _H = 4.0
@@ -52,7 +60,13 @@ BUILTIN_NAMES: dict[int, str] = {
     5: "mug",
     6: "bracket",
     7: "bunny",
+    8: "label_can",
 }
+
+#: The built-in objects ``flose synth`` writes by default (the packaged checkpoint's objects).
+DEFAULT_IDS: tuple[int, ...] = (1, 2, 3, 4, 5, 6, 7)
+#: Opt-in catalogue objects of the hard kinds (``builtin_objects("all")``, ``flose synth --builtin all``).
+HARD_IDS: tuple[int, ...] = (8,)
 
 def _drill() -> ObjectModel:
     """1: drill-like block (x forward, z up), 172 x 64 x 132 mm, asymmetric, multi-colour."""
@@ -281,7 +295,32 @@ def _bunny() -> ObjectModel:
     return finish(7, V, F, col)
 
 
-_BUILDERS = {1: _drill, 2: _can, 3: _box, 4: _bowl, 5: _mug, 6: _bracket, 7: _bunny}
+def _label_can() -> ObjectModel:
+    """8: plain cylinder, radius 35 mm, height 110 mm, bevelled rims; a label over 80 deg of the side only."""
+    R, H2, b = 35.0, 55.0, 3.0
+    pieces = [
+        [(0.0, -H2), (R - b, -H2)],  # 0 bottom
+        [(R - b, -H2), (R, -H2 + b)],  # 1 lower bevel
+        [(R, -H2 + b), (R, H2 - b)],  # 2 wall
+        [(R, H2 - b), (R - b, H2)],  # 3 upper bevel
+        [(R - b, H2), (0.0, H2)],  # 4 lid
+    ]
+    V, F, _r, z, phi, piece = revolve(pieces, _H)
+    F = orient_outward(V, F)
+    col = np.tile([226.0, 224.0, 216.0], (len(V), 1))  # off-white body: no cue about the axis
+    col[(piece == 0) | (piece == 4)] = (150, 150, 155)  # grey lid and bottom (rotationally uniform)
+    e = 1e-6
+    deg = np.degrees(phi)
+    label = (piece == 2) & (deg <= 80 + e) & (np.abs(z) <= 32 + e)
+    col[label] = (180, 30, 40)  # red label
+    # White "text" bars of different lengths on three rows, then a black block (a barcode's place).
+    for z0, z1, d0, d1 in ((18, 26, 8, 72), (4, 10, 8, 52), (-10, -4, 20, 72)):
+        col[label & (z >= z0 - e) & (z <= z1 + e) & (deg >= d0 - e) & (deg <= d1 + e)] = (245, 245, 245)
+    col[label & (z >= -28 - e) & (z <= -18 + e) & (deg >= 44 - e) & (deg <= 76 + e)] = (20, 20, 20)
+    return finish(8, V, F, col)
+
+
+_BUILDERS = {1: _drill, 2: _can, 3: _box, 4: _bowl, 5: _mug, 6: _bracket, 7: _bunny, 8: _label_can}
 
 
 def _rot(axis: int, angle: float) -> np.ndarray:
@@ -299,21 +338,46 @@ def _symmetries(obj_id: int) -> Symmetries:
     return Symmetries()
 
 
-@functools.lru_cache(maxsize=1)
-def _cached() -> tuple:
-    return tuple((_BUILDERS[i](), _symmetries(i)) for i in sorted(_BUILDERS))
+@functools.cache
+def _cached(obj_id: int) -> tuple:
+    return _BUILDERS[obj_id](), _symmetries(obj_id)
 
 
-def builtin_objects() -> list[tuple[ObjectModel, Symmetries]]:
-    """The built-in procedural objects with their BOP symmetry annotations, ids 1..7.
+def resolve_builtin_ids(ids: Sequence[int] | str | None = None) -> tuple[int, ...]:
+    """Catalogue ids from a selection: None or ``"default"`` -> :data:`DEFAULT_IDS`, ``"all"`` -> every id, a
+    comma-separated string (``"1,5,8"``) or a sequence of ints -> those ids, sorted and unique.
 
-    Returns a new list of ``(ObjectModel, Symmetries)``; models are in mm with their origin at
+    Raises ValueError for an id that is not in the catalogue (the message names the known ids)."""
+    if ids is None or (isinstance(ids, str) and ids.strip() == "default"):
+        return DEFAULT_IDS
+    if isinstance(ids, str) and ids.strip() == "all":
+        return tuple(sorted(_BUILDERS))
+    if isinstance(ids, str):
+        try:
+            ids = [int(x) for x in ids.split(",") if x.strip()]
+        except ValueError:
+            raise ValueError(f"built-in object selection {ids!r}: use 'default', 'all' or ids like '1,5,8'") from None
+    out = tuple(sorted({int(i) for i in ids}))
+    bad = [i for i in out if i not in _BUILDERS]
+    if bad or not out:
+        known = ", ".join(f"{i} {n}" for i, n in BUILTIN_NAMES.items())
+        raise ValueError(f"built-in object ids {bad or 'none'} are not in the catalogue ({known})")
+    return out
+
+
+def builtin_objects(ids: Sequence[int] | str | None = None) -> list[tuple[ObjectModel, Symmetries]]:
+    """The built-in procedural objects with their BOP symmetry annotations.
+
+    ids: which objects (:func:`resolve_builtin_ids`); None gives :data:`DEFAULT_IDS` (1-7), ``"all"`` the
+    whole catalogue including :data:`HARD_IDS`.
+    Returns a new list of ``(ObjectModel, Symmetries)`` in id order; models are in mm with their origin at
     the centre of their bounding box, per-vertex colours (V, 3) uint8 and unit normals (V, 3).
     The meshes are built once and cached; every call returns fresh, writeable copies, so
     callers cannot change what later callers get.
     """
     out = []
-    for m, s in _cached():
+    for i in resolve_builtin_ids(ids):
+        m, s = _cached(i)
         mc = ObjectModel(
             obj_id=m.obj_id,
             vertices=m.vertices.copy(),
@@ -326,5 +390,3 @@ def builtin_objects() -> list[tuple[ObjectModel, Symmetries]]:
                                          for a, o in s.continuous))
         out.append((mc, sc))
     return out
-
-
