@@ -4,7 +4,7 @@
         [--candidate "steps=2,hypotheses=8,refine=2" ...] [--threads 1] --out FILE.json
 
 Each setting runs `predict_dataset` (GT visible masks) and `evaluate_results` on every dataset; the JSON holds AR,
-AR_MSSD, counts (failed, low-confidence), the mean seconds per object per stage, and the confidence tally: per
+AR_MSSD, AR per object, counts (failed, low-confidence), the mean seconds per object per stage, and the confidence tally: per
 estimate its score and whether it is correct (MSSD <= 0.1 of the diameter against the closest GT of its object),
 and for each threshold how many estimates it flags and how many of those are wrong. Timings are only comparable
 within one run (same machine, same load): compare them as ratios to the first setting.
@@ -98,6 +98,7 @@ def main() -> None:
             row["datasets"][d.name] = {"ar": sc["bop19_average_recall"], "ar_mssd": sc["bop19_average_recall_mssd"],
                                        "estimates": s["estimates"], "failed": s["failed"],
                                        "low_confidence": s["low_confidence"], "wall_s": time.perf_counter() - t0,
+                                       "per_object": {o: v["AR"] for o, v in sc["per_object"].items()},
                                        "seconds_per_object": s["mean_seconds_per_object"],
                                        "confidence": confidence_tally(d, out_csv, sc.pop("details"))}
             print(f"{name:40s} {d.name:12s} AR {sc['bop19_average_recall']:.3f} MSSD {sc['bop19_average_recall_mssd']:.3f} "
