@@ -76,6 +76,8 @@ def main() -> None:
     ap.add_argument("--proposals", default="flow", help="comma list: flow | null (T turned by a random rotation: the "
                     "flow's margin over it is what it learned; tests/helpers/oracles.py)")
     ap.add_argument("--checkpoint", type=Path, default=None)
+    ap.add_argument("--allow-unseen", action="store_true", help="score objects the checkpoint was not trained on "
+                    "(e.g. the packaged model on the hard object 8 of `flose synth --builtin all`)")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--out", type=Path, required=True)
     a = ap.parse_args()
@@ -88,7 +90,7 @@ def main() -> None:
     results = {"threads": a.threads, "datasets": [str(d) for d in a.dataset], "settings": []}
     runs = [(f"{n}+{kind}" if kind != "flow" else n, cfg, kind) for n, cfg in settings for kind in a.proposals.split(",")]
     for name, cfg, kind in runs:
-        est = make_estimator(a.checkpoint, cfg, proposals=kind)
+        est = make_estimator(a.checkpoint, cfg, proposals=kind, allow_unseen=a.allow_unseen)
         row = {"name": name, "proposals": kind, "config": cfg.to_dict(), "datasets": {}}
         for d in a.dataset:
             out_csv = a.out.parent / f"{a.out.stem}_{name.replace('=', '').replace(',', '_').replace('+', '_')}_{d.name}.csv"
