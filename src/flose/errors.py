@@ -32,3 +32,20 @@ class FloseInputError(Exception):
     def __reduce__(self):
         # picklable with its fields (an error raised in a `flose evaluate --workers` process reaches the parent)
         return (type(self), (self.path, self.problem, self.fix, self.field))
+
+
+def import_open3d():
+    """The ``open3d`` module, or a :class:`FloseInputError` naming what is missing and the fix.
+
+    Open3D's wheel links Debian's ``libusb-1.0-0`` at import time; a machine without it otherwise gets a
+    traceback from deep inside the first stage that touches a point cloud.
+    """
+    try:
+        import open3d
+    except ImportError as exc:
+        if "libusb" in str(exc):
+            raise FloseInputError(None, f"Open3D cannot load a system library ({exc})",
+                                  "install Debian's libusb-1.0-0: sudo apt-get install -y libusb-1.0-0") from exc
+        raise FloseInputError(None, f"Open3D cannot be imported ({exc})",
+                              "pip install open3d-cpu, or reinstall flose with pip install -e .") from exc
+    return open3d

@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from flose.types import ObjectModel
-from flose.errors import FloseInputError
+from flose.errors import FloseInputError, import_open3d
 from flose.geometry.camera import depth_to_points
 from flose.geometry.pointcloud import estimate_normals, resample_indices, sample_surface
 
@@ -81,7 +81,7 @@ class QuerySet:
             from scipy.spatial import cKDTree
 
             return cKDTree(self.points).query(pts_mm, k=1)[0]
-        import open3d as o3d
+        o3d = import_open3d()
 
         if self._scene is None:
             sc = o3d.t.geometry.RaycastingScene()

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from flose.errors import import_open3d
 from flose.types import ObjectModel
 
 
@@ -34,7 +35,7 @@ def estimate_normals(points: np.ndarray, k: int = 16, towards: np.ndarray | None
     ``towards``: a viewpoint (3,) the normals are flipped to face (the camera origin for depth
     points); without it the orientation is arbitrary but consistent per call.
     """
-    import open3d as o3d
+    o3d = import_open3d()
 
     pts = np.asarray(points, dtype=np.float64)
     if len(pts) < 3:

@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from flose.errors import import_open3d
 from flose.geometry.mesh import model_color_at
 from flose.types import ObjectModel
 from flose.geometry.camera import pixel_rays
@@ -84,7 +85,7 @@ class ModelScene:
     """One object's BVH in its model frame (Open3D works in float32; mm keep ~1e-4 mm precision)."""
 
     def __init__(self, model: ObjectModel):
-        import open3d as o3d
+        o3d = import_open3d()
 
         self.model = model
         self.bounds = np.stack([model.vertices.min(0), model.vertices.max(0)])  # (2, 3) mm, min and max corner
@@ -97,12 +98,12 @@ class ModelScene:
     def cast_t(self, rays: np.ndarray, nthreads: int = 0) -> np.ndarray:
         """Hit distance only: rays (P, 6) float32 ``[o, d]`` in the model frame -> (P,) float32 (inf = no hit).
         nthreads: ray-casting threads (0 = Open3D's choice); the values do not depend on it."""
-        import open3d as o3d
+        o3d = import_open3d()
 
         return self.scene.cast_rays(o3d.core.Tensor(rays), nthreads=nthreads)["t_hit"].numpy()
 
     def cast(self, origins: np.ndarray, dirs: np.ndarray):
-        import open3d as o3d
+        o3d = import_open3d()
 
         rays = np.empty((len(dirs), 6), dtype=np.float32)
         rays[:, :3] = origins

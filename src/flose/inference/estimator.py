@@ -35,7 +35,7 @@ import numpy as np
 import torch
 
 from flose.checkpoint import checkpoint_digest, load_checkpoint, same_backend, read_objects
-from flose.errors import FloseInputError
+from flose.errors import FloseInputError, import_open3d
 from flose.features.appearance.pca import PCAProjector
 from flose.features.appearance.query import query_features
 from flose.features.appearance.registry import make_backend
@@ -116,7 +116,7 @@ class PoseEstimator:
         if cfg.threads:
             torch.set_num_threads(int(cfg.threads))
         # the stages' libraries load here, not inside the first image's timed stages (Open3D alone ~1 s)
-        import open3d  # noqa: F401
+        import_open3d()
         import scipy.ndimage  # noqa: F401
         import scipy.spatial  # noqa: F401
 

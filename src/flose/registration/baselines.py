@@ -20,6 +20,7 @@ import time
 
 import numpy as np
 
+from flose.errors import import_open3d
 from flose.geometry.rigid import kabsch
 from flose.registration.icp import IcpJob, IcpOutput, evaluate
 from flose.registration.icp import icp as icp_ours  # the name `icp` is an argument of fpfh_ransac_icp
@@ -28,7 +29,7 @@ from flose.registration.types import ModelIndex, PoseResult, SolverParams, _to_n
 
 
 def _reg():
-    import open3d as o3d
+    o3d = import_open3d()
 
     return o3d, o3d.pipelines.registration
 

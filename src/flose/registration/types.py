@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from flose.errors import import_open3d
 from flose.geometry.pointcloud import estimate_normals
 from flose.geometry.rigid import invert
 
@@ -243,7 +244,7 @@ class ModelIndex:
 
     def o3d_cloud(self, with_normals: bool = False):
         """An ``open3d.geometry.PointCloud`` of the points (cached); with normals on request."""
-        import open3d as o3d
+        o3d = import_open3d()
 
         if self._o3d is None:
             self._o3d = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(self.points))
