@@ -12,6 +12,7 @@ import torch
 from flose.checkpoint import load_safetensors
 from flose.config import FloseConfig
 from flose.errors import FloseInputError
+from flose.synth import SynthConfig, generate_dataset
 from flose.training import TrainData, train
 from flose.training import shards as sh
 from flose.training.loader import StepBatchSampler, make_loader
@@ -141,3 +142,19 @@ def test_train_data_holds_an_index_not_the_clouds(prepared, monkeypatch):
         prepared.instance(i)
     with open("/proc/self/maps") as f:
         assert str(prepared.cache) not in f.read()
+
+
+def test_data_with_other_objects_is_projected_with_the_runs_pca_which_is_never_refitted(data, prepared, tmp_path):
+    """`eval_model --dataset HELDOUT` prepares a split with fewer objects in the run's folder: the run's PCA (part of
+    its model, in its manifest) must project it unchanged; refitting it on those objects overwrote the model."""
+    other = tmp_path / "other"
+    generate_dataset(other, scenes=1, images_per_scene=1, seed=5, splits=("test",), builtin="1,3",
+                     config=SynthConfig(width=160, height=120), progress=False)
+    run = tmp_path / "run"
+    shutil.copytree(prepared.run_dir, run)
+    before = (run / "pca.safetensors").read_bytes()
+    d = TrainData(_cfg(), other, "test", run, progress=False, images_per_shard=1)
+    assert d.obj_ids != prepared.obj_ids  # another object set: a fit on it would give another basis
+    assert (run / "pca.safetensors").read_bytes() == before
+    assert np.array_equal(d.pca.components_, prepared.pca.components_)
+    assert np.array_equal(d.pca.mean_, prepared.pca.mean_)

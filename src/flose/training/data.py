@@ -202,7 +202,7 @@ class TrainData:
 
     def _appearance(self, backend, load: bool = False) -> None:
         """Query features per object (multi-view, cached), the PCA fitted on S^Q only and applied to S^Q
-        (``self.pca`` then projects every S^T). ``load``: the PCA and the query features that another process
+        (``self.pca`` then projects every S^T); a run that has its ``pca.safetensors`` keeps it (never refitted). ``load``: the PCA and the query features that another process
         (DDP rank 0) computed and saved are read back, nothing is fitted or written. A resumed preparation reads
         the cache's own ``query.safetensors`` (the basis its finished shards were projected with)."""
         q = sh.read_query(self.cache, self.key)
@@ -212,8 +212,14 @@ class TrainData:
             feat_dir = self.run_dir / "features"
             sq = {o: query_features(backend, qs.model, qs.points, n_views=self.cfg.appearance_views,
                                     cache_dir=feat_dir).features for o, qs in self.query.items()}
-            pca = PCAProjector(self.cfg.feat_dim).fit([sq[o] for o in self.obj_ids])
-            pca.save(self.run_dir / "pca.safetensors")
+            pca_file = self.run_dir / "pca.safetensors"
+            if pca_file.is_file():
+                # the run's basis is part of its model: a second phase, a rebuilt cache or another dataset (an
+                # evaluation on a split with fewer objects) projects with it; refitting would overwrite the model
+                pca = PCAProjector.load(pca_file)
+            else:
+                pca = PCAProjector(self.cfg.feat_dim).fit([sq[o] for o in self.obj_ids])
+                pca.save(pca_file)
             sh.write_query(self.cache, self.key, {o: pca.transform(sq[o]) for o in self.query}, pca)
             q = sh.read_query(self.cache, self.key)
         self.pca = PCAProjector.from_arrays(self.cfg.feat_dim, q["pca_mean"].numpy(), q["pca_components"].numpy(),
