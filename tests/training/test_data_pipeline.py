@@ -158,3 +158,8 @@ def test_data_with_other_objects_is_projected_with_the_runs_pca_which_is_never_r
     assert (run / "pca.safetensors").read_bytes() == before
     assert np.array_equal(d.pca.components_, prepared.pca.components_)
     assert np.array_equal(d.pca.mean_, prepared.pca.mean_)
+    # a fresh training into that folder (fit_pca, what `flose train` passes without --resume) fits its own basis
+    shutil.rmtree(d.cache)
+    fresh = TrainData(_cfg(), other, "test", run, progress=False, images_per_shard=1, fit_pca=True)
+    assert (run / "pca.safetensors").read_bytes() != before
+    assert not np.array_equal(fresh.pca.components_, prepared.pca.components_)

@@ -72,13 +72,15 @@ class TrainData:
     In RAM: ``ids`` (n, 5) int64 (scene_id, im_id, gt_id, obj_id, val), ``R`` (n, 3, 3) and ``t`` (n, 3) float64
     (GT poses, mm), ``loc`` (n, 3) int64 (shard, start, length), ``train_idx`` / ``val_idx`` (int64 arrays into
     them) and the query sets (about 170 bytes per instance; no cloud). ``images_per_shard``: the shard size (in
-    the cache key).
+    the cache key). ``fit_pca``: fit the appearance PCA on this data even when the run has a ``pca.safetensors`` (a
+    fresh training into an old run folder); by default a run's basis, part of its model, is kept.
     """
 
     def __init__(self, cfg: FloseConfig, dataset: str | Path, split: str, run_dir: str | Path, progress: bool = True,
                  obj_ids: list[int] | None = None, max_images: int | None = None,
-                 images_per_shard: int = IMAGES_PER_SHARD):
+                 images_per_shard: int = IMAGES_PER_SHARD, fit_pca: bool = False):
         self.cfg, self.split = cfg, split
+        self.fit_pca = bool(fit_pca)
         self.ds = BopDataset(dataset)
         self.run_dir = Path(run_dir)
         self.images_per_shard = int(images_per_shard)
@@ -213,7 +215,7 @@ class TrainData:
             sq = {o: query_features(backend, qs.model, qs.points, n_views=self.cfg.appearance_views,
                                     cache_dir=feat_dir).features for o, qs in self.query.items()}
             pca_file = self.run_dir / "pca.safetensors"
-            if pca_file.is_file():
+            if pca_file.is_file() and not self.fit_pca:
                 # the run's basis is part of its model: a second phase, a rebuilt cache or another dataset (an
                 # evaluation on a split with fewer objects) projects with it; refitting would overwrite the model
                 pca = PCAProjector.load(pca_file)
@@ -224,7 +226,7 @@ class TrainData:
             q = sh.read_query(self.cache, self.key)
         self.pca = PCAProjector.from_arrays(self.cfg.feat_dim, q["pca_mean"].numpy(), q["pca_components"].numpy(),
                                             q["pca_explained_variance"].numpy())
-        if not load and not (self.run_dir / "pca.safetensors").is_file():
+        if not load and (self.fit_pca or not (self.run_dir / "pca.safetensors").is_file()):
             self.pca.save(self.run_dir / "pca.safetensors")
         for o, qs in self.query.items():
             qs.features = q[f"query_features_{o}"].numpy()

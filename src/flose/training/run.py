@@ -95,7 +95,9 @@ def train(cfg: FloseConfig, dataset: str | Path, split: str, run_dir: str | Path
         w = run_dir / "encoder.safetensors"
         if w.is_file():
             load_weights(model.encoder, load_safetensors(w), where=str(w))
-    data = TrainData(cfg, dataset, split, run_dir, progress=progress and rank == 0, max_images=max_images)
+    # a fresh training fits its own appearance PCA; a resumed one or a flow phase keeps the run's
+    data = TrainData(cfg, dataset, split, run_dir, progress=progress and rank == 0, max_images=max_images,
+                     fit_pca=not resume and phase in (None, "encoder"))
     if rank == 0:
         write_json(run_dir / "objects.json", {"obj_ids": data.obj_ids, "diameters": {str(k): v for k, v in data.diameters.items()},
                                               "fingerprints": {str(k): mesh_fingerprint(q.model) for k, q in data.query.items()},
