@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import sys
 
+import numpy as np
 import pytest
 
 from flose.cli import main
@@ -39,8 +40,6 @@ def test_import_open3d_names_the_debian_package(no_libusb):
 
 
 def test_a_stage_that_needs_open3d_raises_the_same_error(no_libusb):
-    import numpy as np
-
     with pytest.raises(FloseInputError, match="libusb-1.0-0"):
         estimate_normals(np.random.default_rng(0).normal(size=(20, 3)))
 

@@ -154,7 +154,7 @@ class TrainData:
         for o, qs in self.query.items():
             if f"query_features_{o}" in d:
                 qs.features = d[f"query_features_{o}"]
-        if "pca_mean" in d and not (self.run_dir / "pca.safetensors").is_file():
+        if "pca_mean" in d and (self.fit_pca or not (self.run_dir / "pca.safetensors").is_file()):
             PCAProjector.from_arrays(self.cfg.feat_dim, d["pca_mean"], d["pca_components"],
                                      d["pca_explained_variance"]).save(self.run_dir / "pca.safetensors")
         bad, kept = int(meta.get("units_bad", 0)), len(self.ids)
@@ -204,7 +204,8 @@ class TrainData:
 
     def _appearance(self, backend, load: bool = False) -> None:
         """Query features per object (multi-view, cached), the PCA fitted on S^Q only and applied to S^Q
-        (``self.pca`` then projects every S^T); a run that has its ``pca.safetensors`` keeps it (never refitted). ``load``: the PCA and the query features that another process
+        (``self.pca`` then projects every S^T); a run's own ``pca.safetensors`` is kept unless ``fit_pca``.
+        ``load``: the PCA and the query features that another process
         (DDP rank 0) computed and saved are read back, nothing is fitted or written. A resumed preparation reads
         the cache's own ``query.safetensors`` (the basis its finished shards were projected with)."""
         q = sh.read_query(self.cache, self.key)
@@ -220,8 +221,7 @@ class TrainData:
                 # evaluation on a split with fewer objects) projects with it; refitting would overwrite the model
                 pca = PCAProjector.load(pca_file)
             else:
-                pca = PCAProjector(self.cfg.feat_dim).fit([sq[o] for o in self.obj_ids])
-                pca.save(pca_file)
+                pca = PCAProjector(self.cfg.feat_dim).fit([sq[o] for o in self.obj_ids])  # saved below
             sh.write_query(self.cache, self.key, {o: pca.transform(sq[o]) for o in self.query}, pca)
             q = sh.read_query(self.cache, self.key)
         self.pca = PCAProjector.from_arrays(self.cfg.feat_dim, q["pca_mean"].numpy(), q["pca_components"].numpy(),
