@@ -59,20 +59,37 @@ def confidence_tally(dataset: Path, csv_path: Path, details: list) -> dict:
 
 
 def parse_candidate(text: str) -> dict:
+    """``"field=value,..."`` -> dict; integers, floats, True/False and None are converted, other values stay text."""
     out = {}
     for kv in filter(None, text.split(",")):
         k, v = kv.split("=")
-        out[k] = None if v == "None" else (v if not v.lstrip("-").isdigit() else int(v))
-        if v in ("True", "False"):
-            out[k] = v == "True"
+        if v in ("True", "False", "None"):
+            out[k] = {"True": True, "False": False, "None": None}[v]
+        elif v.lstrip("-").isdigit():
+            out[k] = int(v)
+        else:
+            try:
+                out[k] = float(v) if k != "base" else v
+            except ValueError:
+                out[k] = v
     return out
+
+
+def setting_from_spec(text: str, threads: int | None = 1) -> InferenceConfig:
+    """An :class:`InferenceConfig` from ``"base=PRESET,field=value,solver.field=value,..."`` (base: accurate);
+    ``solver.X`` sets ``SolverParams.X`` of the base preset's solver settings."""
+    kw = parse_candidate(text)
+    base = kw.pop("base", "accurate")
+    solver = {k.split(".", 1)[1]: kw.pop(k) for k in [k for k in kw if k.startswith("solver.")]}
+    cfg = InferenceConfig.preset(base, threads=threads, **kw)
+    return cfg.replace(solver_params=cfg.solver_params.replace(**solver)) if solver else cfg
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--dataset", action="append", required=True, type=Path)
     ap.add_argument("--presets", default="accurate,paper,fast")
-    ap.add_argument("--candidate", action="append", default=[], help="base=PRESET,field=value,... (base: accurate)")
+    ap.add_argument("--candidate", action="append", default=[], help="base=PRESET,field=value,solver.field=value,... (base: accurate; solver.X: SolverParams.X)")
     ap.add_argument("--proposals", default="flow", help="comma list: flow | null (T turned by a random rotation: the "
                     "flow's margin over it is what it learned; tests/helpers/oracles.py)")
     ap.add_argument("--checkpoint", type=Path, default=None)
@@ -83,10 +100,7 @@ def main() -> None:
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     settings = [(p, InferenceConfig.preset(p, threads=a.threads)) for p in filter(None, a.presets.split(","))]
-    for c in a.candidate:
-        kw = parse_candidate(c)
-        base = kw.pop("base", "accurate")
-        settings.append((c, InferenceConfig.preset(base, threads=a.threads, **kw)))
+    settings += [(c, setting_from_spec(c, a.threads)) for c in a.candidate]
     results = {"threads": a.threads, "datasets": [str(d) for d in a.dataset], "settings": []}
     runs = [(f"{n}+{kind}" if kind != "flow" else n, cfg, kind) for n, cfg in settings for kind in a.proposals.split(",")]
     for name, cfg, kind in runs:

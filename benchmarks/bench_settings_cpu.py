@@ -3,7 +3,8 @@
     python -m benchmarks.bench_settings_cpu --dataset data/heldout "" "refine_merge=None" "base=fast,refine_exit=1.0"
 
 Each setting is ``field=value,...`` of :class:`flose.inference.config.InferenceConfig` on the ``accurate`` preset
-(``base=PRESET`` picks another; ``""`` is the preset itself). The stage clock is process time, as in
+(``base=PRESET`` picks another; ``""`` is the preset itself; ``solver.X=V`` sets ``SolverParams.X``; ``--checkpoint
+RUN`` another model). The stage clock is process time, as in
 ``bench_stage_cpu``, so other jobs on the cores inflate the seconds far less than wall time; the ICP iteration
 counts (the solver's ICP and the dense refinement's) do not depend on the load at all. Poses, AR and iterations
 are exact; compare seconds within one run only. The first image is run once before (imports, query features).
@@ -25,10 +26,9 @@ import flose.inference.estimator as estimator_module
 import flose.inference.selection as selection_module
 import flose.registration.solve as solve_module
 from flose.eval.evaluate import evaluate_results
-from flose.inference.config import InferenceConfig
 from flose.inference.dataset import predict_dataset
 from flose.io.files import write_json
-from benchmarks.bench_presets import parse_candidate
+from benchmarks.bench_presets import setting_from_spec
 
 
 def _count_iterations(module, key: str, counts: dict) -> None:
@@ -48,6 +48,7 @@ def main() -> None:
     ap.add_argument("--dataset", type=Path, required=True)
     ap.add_argument("settings", nargs="+")
     ap.add_argument("--out", type=Path, default=None, help="JSON of the rows")
+    ap.add_argument("--checkpoint", default=None, help="run directory (default: the packaged checkpoint)")
     a = ap.parse_args()
     torch.set_num_threads(1)
     estimator_module.time = types.SimpleNamespace(perf_counter=time.process_time)
@@ -57,14 +58,7 @@ def main() -> None:
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for k, spec in enumerate(a.settings):
-            kw = parse_candidate(spec)
-            for f, v in kw.items():
-                if isinstance(v, str) and f != "base":
-                    try:
-                        kw[f] = float(v)
-                    except ValueError:
-                        pass
-            est = estimator_module.PoseEstimator(None, InferenceConfig.preset(kw.pop("base", "accurate"), threads=1, **kw))
+            est = estimator_module.PoseEstimator(a.checkpoint, setting_from_spec(spec, threads=1))
             if k == 0:
                 predict_dataset(est, a.dataset, "test", Path(tmp) / "warm.csv", resume=False, progress=False, max_images=1)
             counts.clear()
