@@ -42,3 +42,31 @@ def test_attention_flops_equal_what_the_counter_sees_on_the_math_attention_path(
             flow(x, t, cond, target_only=target_only)
     matmuls = sum(2 * m * k * n * c for (m, k, n), c in log.shapes.items())
     assert matmuls > 0 and math.get_total_flops() == matmuls + attention_flops(B, N, D, 2, target_only)
+
+
+def _run_file(path, rows):
+    import json
+
+    settings = [{"name": n, "proposals": "flow", "config": cfg.to_dict(),
+                 "datasets": {"heldout": {"ar": ar, "seconds_per_object": {"total": 1.0}}}} for n, cfg, ar in rows]
+    path.write_text(json.dumps({"threads": 1, "datasets": ["heldout"], "settings": settings}))
+    return path
+
+
+def test_seeds_table_pools_seeds_per_setting_and_refuses_a_seed_that_disagrees(tmp_path):
+    from benchmarks.seeds_table import collect, setting_name
+
+    acc, fast = InferenceConfig.preset("accurate"), InferenceConfig.preset("fast")
+    a = _run_file(tmp_path / "a.json", [("", acc, 0.9), ("f", fast, 0.6)])
+    b = _run_file(tmp_path / "b.json", [("seed=1", acc.replace(seed=1), 0.8), ("h8", acc.replace(hypotheses=8), 0.7)])
+    t = collect([("m", a), ("m", b)])
+    assert t[("m", "accurate", "flow")]["heldout"] == {0: (0.9, 1.0), 1: (0.8, 1.0)}
+    assert t[("m", "fast", "flow")]["heldout"] == {0: (0.6, 1.0)}
+    assert setting_name(acc.replace(hypotheses=8, seed=2).to_dict()) == "hypotheses=8"
+    c = _run_file(tmp_path / "c.json", [("", acc, 0.5)])
+    with pytest.raises(SystemExit, match="seed 0"):
+        collect([("m", a), ("m", c)])
+    old = acc.to_dict()
+    del old["refine_merge"]
+    with pytest.raises(SystemExit, match="older code"):
+        setting_name(old)
