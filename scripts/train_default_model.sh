@@ -1,25 +1,28 @@
 #!/usr/bin/env bash
-# Reproduces the packaged checkpoint (src/flose/assets/default_model) on a 2-core CPU.
+# Reproduces the packaged checkpoint (src/flose/assets/default_model) on a 2-core CPU, one thread per job.
 # Run from the repo root with the real test sets' folder beside it (REAL=..., default ../shared/data/real): only their
-# meshes are used, never their images (scripts/make_models.py).
-# The packaged model has N = 256 points per sample (the cpu preset now defaults to 128: --points 256 keeps it);
-# the flow legs take N from the run directory. A model about as good in one 45-minute command:
-# docs/training.md#a-useful-model-in-45-minutes.
-# The packaged run: encoder 600 steps (12.2 min); flow in three legs, as it happened (--stop-at-step replays
-# each stop; every --resume continues from RUN/train_state on the new schedule length):
-#   1. stopped by an 80-minute budget at step 1835 of a 2000-step cosine schedule (78.5 min);
-#   2. continued on a 4200-step schedule (learning rate back up to 0.6 x its peak), stopped at step 2426;
-#   3. continued on a 3100-step schedule (the rate drops to its tail) to the end: 3100 steps, 137.7 min in all
-#      (2.5-2.7 s per step, one thread, another job on the second core).
+# meshes are used, never their images (scripts/make_models.py). What each step took and reached:
+# docs/training.md#the-packaged-checkpoint.
+#   1. 10 meshes: the 8 built-in objects (with the hard label can) + LM-O object 5 + the TYO-L basket; 240 renders.
+#   2. encoder: the cpu preset's 2400 steps (19 min).
+#   3. flow leg 1: logit-normal t, a 9000-step cosine schedule fitted to a 65-minute budget (5480 steps here).
+#   4. flow leg 2: a warm restart from leg 1 (--init: new schedule, warm-up and peak learning rate again, data seed
+#      1), fitted to a 72-minute budget.
+# Both flow legs are stopped by the clock (--max-minutes fits the cosine to the budget), so another machine does
+# another number of steps; the steps this machine did are in the runs' train_report.json.
 set -euo pipefail
 PY=${PY:-.venv/bin/python}
 FLOSE=${FLOSE:-.venv/bin/flose}
 D=${D:-data}
 R=${R:-runs/default}
-$PY scripts/make_models.py --out $D/models9 --real "${REAL:-../shared/data/real}"
-$FLOSE synth --out $D/synth9 --models $D/models9 --scenes 24 --images-per-scene 10 --seed 0 --splits train_pbr
-OMP_NUM_THREADS=1 $FLOSE train --dataset $D/synth9 --out $R --preset cpu --points 256 --phase encoder --threads 1
-OMP_NUM_THREADS=1 $FLOSE train --dataset $D/synth9 --out $R --preset cpu --phase flow --steps-flow 2000 --stop-at-step 1835 --threads 1
-OMP_NUM_THREADS=1 $FLOSE train --dataset $D/synth9 --out $R --preset cpu --phase flow --resume --steps-flow 4200 --stop-at-step 2426 --threads 1
-OMP_NUM_THREADS=1 $FLOSE train --dataset $D/synth9 --out $R --preset cpu --phase flow --resume --steps-flow 3100 --threads 1
+export OMP_NUM_THREADS=1
+$PY scripts/make_models.py --out $D/models10 --real "${REAL:-../shared/data/real}" --builtin all
+$FLOSE synth --out $D/synth10 --models $D/models10 --scenes 24 --images-per-scene 10 --seed 0 --splits train_pbr
+$FLOSE train --dataset $D/synth10 --out $R.encoder --preset cpu --phase encoder --threads 1 --seed 0
+cp -r $R.encoder $R.leg1
+$FLOSE train --dataset $D/synth10 --out $R.leg1 --preset cpu --phase flow --threads 1 --seed 0 \
+    --time-dist logit_normal --steps-flow 9000 --max-minutes 65
+cp -r $R.encoder $R
+$FLOSE train --dataset $D/synth10 --out $R --preset cpu --phase flow --threads 1 --seed 1 --init $R.leg1 \
+    --time-dist logit_normal --steps-flow 9000 --max-minutes 72
 $FLOSE export --run $R --out src/flose/assets/default_model

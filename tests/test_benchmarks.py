@@ -58,11 +58,11 @@ def test_seeds_table_pools_seeds_per_setting_and_refuses_a_seed_that_disagrees(t
 
     acc, fast = InferenceConfig.preset("accurate"), InferenceConfig.preset("fast")
     a = _run_file(tmp_path / "a.json", [("", acc, 0.9), ("f", fast, 0.6)])
-    b = _run_file(tmp_path / "b.json", [("seed=1", acc.replace(seed=1), 0.8), ("h8", acc.replace(hypotheses=8), 0.7)])
+    b = _run_file(tmp_path / "b.json", [("seed=1", acc.replace(seed=1), 0.8), ("h12", acc.replace(hypotheses=12), 0.7)])
     t = collect([("m", a), ("m", b)])
     assert t[("m", "accurate", "flow")]["heldout"] == {0: (0.9, 1.0), 1: (0.8, 1.0)}
     assert t[("m", "fast", "flow")]["heldout"] == {0: (0.6, 1.0)}
-    assert setting_name(acc.replace(hypotheses=8, seed=2).to_dict()) == "hypotheses=8"
+    assert setting_name(acc.replace(hypotheses=12, seed=2).to_dict()) == "hypotheses=12"
     c = _run_file(tmp_path / "c.json", [("", acc, 0.5)])
     with pytest.raises(SystemExit, match="seed 0"):
         collect([("m", a), ("m", c)])

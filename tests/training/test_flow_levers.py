@@ -118,6 +118,5 @@ def test_old_configs_without_the_lever_fields_load():
         del d["train"][k]
     cfg = FloseConfig.from_dict(json.loads(json.dumps(d)))
     assert cfg.train.time_dist == "u_shaped" and cfg.train.rot_curriculum == 0.0
-    packaged = json.loads((DEFAULT_MODEL / "config.json").read_text())
-    assert "time_dist" not in packaged["train"]
-    assert FloseConfig.from_dict(packaged).train.time_dist == "u_shaped"
+    packaged = json.loads((DEFAULT_MODEL / "config.json").read_text())  # trained with the logit-normal law
+    assert FloseConfig.from_dict(packaged).train.time_dist == packaged["train"]["time_dist"] == "logit_normal"

@@ -49,10 +49,10 @@ class InferenceConfig:
     """
 
     steps: int = 2
-    hypotheses: int = 16
+    hypotheses: int = 8
     points: int | None = 128
     select: str = "depth+appearance"
-    refine: int = 4
+    refine: int = 3
     refine_points: int = 1024
     refine_iterations: int = 50
     refine_merge: float | None = 0.1
@@ -134,10 +134,12 @@ class InferenceConfig:
         return next((k for k, v in PRESETS.items() if v.replace(device=self.device, threads=self.threads) == self), None)
 
 
-#: The named presets. ``accurate``: the most accurate setting measured with the packaged checkpoint;
-#: ``paper``: the paper's inference; ``fast``: the best measured at <= 0.5 s per object on one thread.
+#: The named presets, picked on the synthetic split with the packaged checkpoint over estimator seeds 0-2 and checked
+#: on the held-out split (docs/results.md#presets). ``accurate``: within the seed spread of the most accurate
+#: setting measured (16 hypotheses, refine 4), the fastest of them; ``paper``: the paper's inference; ``fast``: the
+#: most accurate measured at <= 0.5 s per object on one thread.
 PRESETS: dict[str, InferenceConfig] = {
     "accurate": InferenceConfig(),
     "paper": InferenceConfig(steps=10, hypotheses=1, points=None, select="fitness", refine=0),
-    "fast": InferenceConfig(steps=2, hypotheses=8, points=64, select="depth+appearance", refine=2, refine_points=256),
+    "fast": InferenceConfig(steps=2, hypotheses=8, points=64, select="depth+appearance", refine=3, refine_points=256),
 }
