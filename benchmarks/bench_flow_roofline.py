@@ -1,11 +1,11 @@
 """How close the flow's forward pass is to what one CPU core can do: FLOPs, seconds, and this core's matmul peak.
 
-    python -m benchmarks.bench_flow_roofline [--checkpoint RUN] [--samples 16] [--points 128] [--repeats 10]
+    python -m benchmarks.bench_flow_roofline [--checkpoint RUN] [--samples 16] [--points 128] [--forwards-per-object 1]
         [--out benchmarks/results/flow_roofline.json]
 
 One thread. The forward is the one ``flose predict`` runs on a CPU at the accurate preset: one chunk of 16 samples
-x 2N = 256 points (``CPU_FLOW_POINTS``), T rows only in the last block; the accurate preset does 2 such forwards per
-object (16 hypotheses x K = 2 Euler steps). Measured, in one process, interleaved round by round so that the load
+x 2N = 256 points (``CPU_FLOW_POINTS``), T rows only in the last block. The accurate preset does one such forward
+per object (8 hypotheses x K = 2 Euler steps = 16 samples); the previous one (16 hypotheses) did 2. Measured, in one process, interleaved round by round so that the load
 of the machine falls on all of them alike:
 
 - ``forward``: CPU seconds of the whole forward (``time.process_time``), median over the rounds;
@@ -78,7 +78,8 @@ def main() -> None:
     ap.add_argument("--checkpoint", default=None, help="run directory (default: the packaged checkpoint)")
     ap.add_argument("--samples", type=int, default=16, help="samples in the chunk (accurate preset: 16)")
     ap.add_argument("--points", type=int, default=128, help="N per part (accurate preset: 128)")
-    ap.add_argument("--forwards-per-object", type=int, default=2, help="chunk forwards per object (16 x K=2 / 16)")
+    ap.add_argument("--forwards-per-object", type=int, default=1,
+                    help="chunk forwards per object: H x K / samples (accurate: 8 x 2 / 16 = 1; previous accurate: 2)")
     ap.add_argument("--rounds", type=int, default=5)
     ap.add_argument("--repeats", type=int, default=10)
     ap.add_argument("--out", type=Path, default=None)
